@@ -108,6 +108,8 @@ devices:                           # each chosen independently: sim | mock | a r
     goal_rate_max_rad_s: [4.8, 4.8, 4.8, 4.8, 4.8]   # per-tick goal rate limit [rad/s] (XM430-W350 no-load speed at 12 V); the core limits first
     return_delay_time_us: 0        # Return Delay Time [us] written at start-up (factory 500 us costs a bus cycle)
     fast_sync_read: auto           # auto: FAST SYNC READ (0x8A) when every servo answers it, else SYNC READ | always | never
+    hot_cycle: loop                # loop: a healthy bus's read and goal write run on the event loop (no thread hand-offs) | worker: always on the bus thread
+    read_ahead: true               # with hot_cycle loop: the next read goes out with each goal write, so a tick never waits a round trip; readings are then up to one period old (their stamps say so)
     reply_timeout_s: 0.004         # wait for a hot-loop reply beyond its wire time [s] (2 x 1 ms USB latency timer + margin)
     read_wait_timeout_s: 0.006     # read() waits this long for the bus thread, then returns the last reading as invalid [s]
     retry_period_s: 0.05           # a servo that stopped answering is probed alone at most this often [s] (the others keep their rate)
@@ -139,6 +141,8 @@ devices:                           # each chosen independently: sim | mock | a r
     goal_rate_max_rad_s: [3.1, 4.8, 4.8]   # per-tick goal rate limit [rad/s] (no-load speeds at 12 V: XM540-W270, XM430-W350)
     return_delay_time_us: 0        # Return Delay Time [us] written at start-up (factory 500 us costs a bus cycle)
     fast_sync_read: auto           # auto: FAST SYNC READ (0x8A) when every servo answers it, else SYNC READ | always | never
+    hot_cycle: loop                # loop: a healthy bus's read and goal write run on the event loop (no thread hand-offs) | worker: always on the bus thread
+    read_ahead: true               # with hot_cycle loop: the next read goes out with each goal write, so a tick never waits a round trip; readings are then up to one period old (their stamps say so)
     reply_timeout_s: 0.004         # wait for a hot-loop reply beyond its wire time [s] (2 x 1 ms USB latency timer + margin)
     read_wait_timeout_s: 0.01      # read() waits this long for the bus thread, then returns the last reading as invalid [s]
     retry_period_s: 0.1            # a servo that stopped answering is probed alone at most this often [s]

@@ -15,7 +15,7 @@ from typing import Any
 import structlog
 
 from teleopd import __version__
-from teleopd.clock import MonotonicClock, VirtualClock
+from teleopd.clock import MonotonicClock, VirtualClock, realtime_event_loop
 from teleopd.config import dump_yaml
 from teleopd.daemon import COMMAND_TIMEOUT_S, CONTROL_COMMANDS, Daemon, ServiceHooks
 from teleopd.errors import TeleopdError
@@ -93,7 +93,8 @@ def _run(
 
     wall0 = time.perf_counter()
     try:
-        asyncio.run(main())
+        with asyncio.Runner(loop_factory=None if clock.is_virtual else realtime_event_loop) as runner:
+            runner.run(main())
     finally:
         try:
             recorder.close()

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from teleopd.clock import realtime_event_loop
 from teleopd.config import RawConfig, load_raw
 from teleopd.control.haptic import AdmittanceParams, GripperParams, HapticRecoveryParams
 from teleopd.control.thrust_model import ThrustModelParams
@@ -375,7 +376,8 @@ def run_emulators(
         install_signals(stop.set)
         await serve(devices, world, clock, merged, stop, on_ready)
 
-    asyncio.run(main())
+    with asyncio.Runner(loop_factory=realtime_event_loop) as runner:
+        runner.run(main())
 
 
 def _servo_preset(section: Mapping[str, Any]) -> dict[str, int | list[int]]:

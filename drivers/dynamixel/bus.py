@@ -49,6 +49,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import os
 import queue
 import threading
 from collections.abc import Callable, Sequence
@@ -58,6 +59,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from drivers.dynamixel import wire
 from drivers.dynamixel.identify import identify_servos
 from drivers.dynamixel.latency import fix_hint, read_latency_timer_ms
 from drivers.dynamixel.sdk import HOT_BLOCK, SdkLink, ServoStatus
@@ -116,6 +118,9 @@ USB_REPLY_MARGIN_S = 0.002
 
 MS_PER_S = 1000.0
 
+DIRECT_READ_CHUNK_BYTES = 4096
+"""Bytes asked of the port per readable event in a direct cycle (a 5-servo reply is ~80 bytes)."""
+
 _CLOSED = DeviceHealth(HealthState.LOST, "closed")
 _NOT_OPEN = DeviceHealth(HealthState.LOST, "not open")
 _OK = DeviceHealth(HealthState.OK)
@@ -135,6 +140,8 @@ class DynamixelBusStatistics:
     """Counters since open (a copy: :meth:`DynamixelBus.statistics`)."""
 
     cycles: int = 0
+    direct_cycles: int = 0
+    """Read cycles run on the event loop (``hot_cycle: loop``, healthy bus); the rest ran on the worker."""
     fast_sync_reads: int = 0
     sync_reads: int = 0
     fast_read_fallbacks: int = 0
@@ -262,9 +269,16 @@ class _ReadJob:
 class _Worker:
     """One thread that runs a bus's jobs in order and, when it has nothing queued, its upkeep."""
 
-    def __init__(self, name: str, loop: asyncio.AbstractEventLoop, idle: Callable[[], None]) -> None:
+    def __init__(
+        self,
+        name: str,
+        loop: asyncio.AbstractEventLoop,
+        idle: Callable[[], None],
+        port_lock: threading.Lock,
+    ) -> None:
         self._loop = loop
         self._idle = idle
+        self._port_lock = port_lock
         self._jobs: queue.SimpleQueue[
             tuple[Callable[..., Any], tuple[Any, ...], asyncio.Future[Any] | None] | None
         ]
@@ -304,7 +318,8 @@ class _Worker:
             result: Any = None
             exc: BaseException | None = None
             try:
-                result = fn(*args)
+                with self._port_lock:
+                    result = fn(*args)
             except BaseException as e:  # handed to whoever awaits it (or kept for the next read)
                 exc = e
             if fut is not None:
@@ -314,7 +329,8 @@ class _Worker:
                 self.failure = exc
             if jobs.empty():
                 try:
-                    self._idle()
+                    with self._port_lock:
+                        self._idle()
                 except BaseException as e:
                     if self.failure is None:
                         self.failure = e
@@ -340,6 +356,78 @@ class _LogLimiter:
         return self._suppressed.pop(key, 0)
 
 
+class _Exchange:
+    """One direct read exchange on the event loop (see :meth:`DynamixelBus._start_exchange`).
+
+    Lives from the request's write to its settling (reply complete, reply timeout, port error or
+    :meth:`abandon`); the bus's port lock is held for all of it and released when it settles."""
+
+    __slots__ = ("answers", "bus", "corrupt", "fast", "fd", "handle", "loop", "reader", "result", "t0")
+
+    def __init__(self, bus: DynamixelBus, loop: asyncio.AbstractEventLoop, fd: int, fast: bool) -> None:
+        self.bus = bus
+        self.loop = loop
+        self.fd = fd
+        self.fast = fast
+        self.reader = bus._direct_reader[fast]
+        self.reader.clear()
+        self.answers: dict[int, wire.Status] = {}
+        self.corrupt: set[int] = set()
+        self.t0 = 0.0
+        self.handle: asyncio.TimerHandle | None = None
+        self.result: asyncio.Future[ServoReading] = loop.create_future()
+
+    def on_readable(self) -> None:
+        try:
+            chunk = os.read(self.fd, DIRECT_READ_CHUNK_BYTES)
+        except BlockingIOError:
+            return
+        except OSError:
+            self.finish(port_ok=False)
+            return
+        known = self.bus._index_by_id
+        for st in self.reader.feed(chunk):
+            if st.data is None:
+                self.corrupt.add(st.servo_id)
+            elif st.servo_id in known and st.servo_id not in self.answers:
+                self.answers[st.servo_id] = st
+        if len(self.answers) >= len(known) or (self.fast and self.corrupt):
+            self.finish(port_ok=True)
+
+    def on_timeout(self) -> None:
+        self.handle = None
+        self.finish(port_ok=True)
+
+    def finish(self, port_ok: bool) -> None:
+        if self.result.done():
+            return
+        self._stop_io()
+        bus = self.bus
+        try:
+            reading = bus._finish_exchange(self, port_ok)
+        except BaseException as exc:
+            bus._port_lock.release()
+            self.result.set_exception(exc)
+            return
+        bus._port_lock.release()
+        self.result.set_result(reading)
+
+    def abandon(self) -> None:
+        """Settle at once with the last reading (the bus is closing); releases the port lock."""
+        if self.result.done():
+            return
+        self._stop_io()
+        self.bus._port_lock.release()
+        self.result.set_result(self.bus._latest)
+
+    def _stop_io(self) -> None:
+        if self.handle is not None:
+            self.handle.cancel()
+            self.handle = None
+        with contextlib.suppress(ValueError, OSError):
+            self.loop.remove_reader(self.fd)
+
+
 class DynamixelBus:
     """A Dynamixel Protocol 2.0 bus as a :class:`teleopd.ports.ServoBus` (see the module docstring).
 
@@ -363,6 +451,7 @@ class DynamixelBus:
         self._period_s = period_s
         self._servos = [_Servo(i, settings, limits, period_s) for i in range(settings.n_joints)]
         self._ids = [s.sid for s in self._servos]
+        self._index_by_id = {s.sid: k for k, s in enumerate(self._servos)}
         table = self._servos[0].table
         cur, vel, pos = (table.item(n) for n in (PRESENT_CURRENT, PRESENT_VELOCITY, PRESENT_POSITION))
         for s in self._servos:
@@ -401,6 +490,24 @@ class DynamixelBus:
         self._goal_slot: list[float] | None = None
         self._write_posted = False
         self._read_job: _ReadJob | None = None
+        self._port_lock = threading.Lock()
+        self._exchange: _Exchange | None = None
+        """A direct read exchange started behind the last goal write (``read_ahead``), not yet consumed."""
+        """Held by whoever uses the port: the worker for each job and its upkeep, the loop for a direct
+        cycle. Every piece of bus state below is changed only by the holder."""
+        self._direct = settings.hot_cycle == "loop"
+        self._direct_read_packet = {
+            fast: wire.sync_read_packet(self._ids, cur.address, HOT_BLOCK.size, fast)
+            for fast in (False, True)
+        }
+        self._direct_reader = {
+            False: wire.StatusReader(None),
+            True: wire.StatusReader(HOT_BLOCK.size),
+        }
+        self._direct_reply_bytes = {
+            False: len(self._ids) * wire.status_reply_bytes(HOT_BLOCK.size),
+            True: wire.fast_reply_bytes(len(self._ids), HOT_BLOCK.size),
+        }
         # Worker-only state:
         self._use_fast = False
         self._fast_ok_last = True
@@ -446,7 +553,7 @@ class DynamixelBus:
         if self._opened:
             return
         self._loop = asyncio.get_running_loop()
-        worker = _Worker(self.name, self._loop, self._upkeep)
+        worker = _Worker(self.name, self._loop, self._upkeep, self._port_lock)
         self._worker = worker
         worker.start()
         try:
@@ -473,6 +580,15 @@ class DynamixelBus:
             raise worker.failure
         loop = self._loop
         assert loop is not None
+        ahead = self._exchange
+        if ahead is not None:
+            # Requested behind the last goal write (read_ahead): usually complete already.
+            self._exchange = None
+            return await ahead.result
+        if self._read_job is None and self._direct_ok() and self._port_lock.acquire(blocking=False):
+            if self._direct_ok():  # still, now that the worker cannot change it
+                return await self._start_exchange(loop, b"").result  # the exchange releases the lock
+            self._port_lock.release()
         fut: asyncio.Future[ServoReading] = loop.create_future()
         job = self._read_job
         if job is None:
@@ -509,6 +625,23 @@ class DynamixelBus:
             )
         self._goal_slot = goals
         if not self._write_posted:
+            # A read-ahead nobody consumed is superseded: this write asks for a newer reading. (One still in
+            # flight settles by itself and releases the port lock; this write then goes to the worker.)
+            self._exchange = None
+            if self._direct_ok() and self._port_lock.acquire(blocking=False):
+                if self._direct_ok():
+                    packet = self._goal_packet()
+                    loop = self._loop
+                    if self._settings.read_ahead and loop is not None:
+                        # The next read goes out with the goals; the exchange releases the lock.
+                        self._exchange = self._start_exchange(loop, packet or b"")
+                        return
+                    try:
+                        self._send_goals(packet)
+                    finally:
+                        self._port_lock.release()
+                    return
+                self._port_lock.release()
             self._write_posted = True
             self._worker.post(self._write_cycle)
 
@@ -558,6 +691,10 @@ class DynamixelBus:
         if self._closed:
             return
         self._closed = True
+        ahead = self._exchange
+        if ahead is not None:
+            self._exchange = None
+            ahead.abandon()
         await self._shutdown_worker(stop_state=self._opened)
         self._opened = False
 
@@ -850,56 +987,67 @@ class DynamixelBus:
     # Worker: hot loop
     # ---------------------------------------------------------------------------------------------
     def _read_cycle(self) -> ServoReading:
+        """One read cycle on the worker, through the SDK (the path of a bus with stale servos)."""
         link = self._link
         clock = self._clock
+        t0 = clock.now()
+        t1 = t0
+        active: list[_Servo] = []
+        statuses: list[ServoStatus] | None = None
+        fast = False
+        if link is not None and not self._port_failed:
+            active = [s for s in self._servos if s.fault is None]
+            if active:
+                ids = [s.sid for s in active]
+                fast = self._use_fast and self._fast_ok_last
+                if fast:
+                    statuses = link.fast_sync_read(ids, self._hot_address, self._hot_length)
+                else:
+                    statuses = link.sync_read(ids, self._hot_address, self._hot_length)
+                t1 = clock.now()
+        return self._absorb(active, statuses, fast, t0, t1)
+
+    def _absorb(
+        self, active: list[_Servo], statuses: list[ServoStatus] | None, fast: bool, t0: float, t1: float
+    ) -> ServoReading:
+        """Take one read exchange's outcome (``statuses`` per ``active`` servo, None: a FAST SYNC READ
+        that failed as a whole; ``t0``/``t1``: the exchange's start and end) into the bus state, the
+        health and ``_latest``; the same for worker and direct cycles. Called by the port lock's holder."""
         servos = self._servos
         stats = self._stats
         stats.cycles += 1
-        t0 = clock.now()
         complete = False
         stamp = t0
-        if link is not None and not self._port_failed:
-            active = [s for s in servos if s.fault is None]
-            if active:
-                ids = [s.sid for s in active]
-                statuses: list[ServoStatus] | None = None
-                fast = self._use_fast and self._fast_ok_last
-                if fast:
-                    stats.fast_sync_reads += 1
-                    statuses = link.fast_sync_read(ids, self._hot_address, self._hot_length)
-                    if statuses is None:
-                        # Cannot blame one servo: the next cycle uses SYNC READ, which can.
-                        self._fast_ok_last = False
-                        stats.fast_read_fallbacks += 1
-                else:
-                    stats.sync_reads += 1
-                    statuses = link.sync_read(ids, self._hot_address, self._hot_length)
-                t1 = clock.now()
-                stamp = 0.5 * (t0 + t1)
-                if statuses is not None:
-                    all_answered = True
-                    unpack = HOT_BLOCK.unpack
-                    for s, status in zip(active, statuses, strict=True):
-                        data = status.data
-                        if (
-                            status.failure is None
-                            and data is not None
-                            and not status.error & STATUS_ALERT_BIT
-                        ):
-                            current, velocity, position = unpack(data)
-                            s.store(current, velocity, position, stamp)
-                        else:
-                            all_answered = False
-                            self._servo_failed(s, status.failure or "hardware error", t1)
-                    complete = all_answered and len(active) == len(servos)
-                    if status_port_failed(statuses):
-                        self._on_port_error(t1)
-                    elif all_answered and not fast and self._use_fast:
-                        self._fast_ok_last = True  # the culprit is out of the group: fast again
+        if active:
+            if fast:
+                stats.fast_sync_reads += 1
+                if statuses is None:
+                    # Cannot blame one servo: the next cycle uses SYNC READ, which can.
+                    self._fast_ok_last = False
+                    stats.fast_read_fallbacks += 1
+            else:
+                stats.sync_reads += 1
+            stamp = 0.5 * (t0 + t1)
+            if statuses is not None:
+                all_answered = True
+                unpack = HOT_BLOCK.unpack
+                for s, status in zip(active, statuses, strict=True):
+                    data = status.data
+                    if status.failure is None and data is not None and not status.error & STATUS_ALERT_BIT:
+                        current, velocity, position = unpack(data)
+                        s.store(current, velocity, position, stamp)
+                    else:
+                        all_answered = False
+                        self._servo_failed(s, status.failure or "hardware error", t1)
+                complete = all_answered and len(active) == len(servos)
+                if status_port_failed(statuses):
+                    self._on_port_error(t1)
+                elif all_answered and not fast and self._use_fast:
+                    self._fast_ok_last = True  # the culprit is out of the group: fast again
         if not complete:
             stats.incomplete_cycles += 1
         self._last_cycle_complete = complete
-        now = clock.now()
+        now = self._clock.now()
         self._update_state(now)
         if complete:
             reading = self._reading(True, stamp)
@@ -907,6 +1055,67 @@ class DynamixelBus:
             reading = self._reading(False, min(s.last_ok_s for s in servos))
         self._latest = reading
         return reading
+
+    # ---------------------------------------------------------------------------------------------
+    # Direct cycles (loop side, port lock held)
+    # ---------------------------------------------------------------------------------------------
+    def _direct_ok(self) -> bool:
+        """A cycle may run on the loop: ``hot_cycle: loop``, open, the port up, every servo answering,
+        no safe state (so absorbing its outcome never needs a blocking SDK call)."""
+        if not self._direct or self._closed or self._port_failed or self._safe_state:
+            return False
+        link = self._link
+        if link is None or link.fd is None:
+            return False
+        return all(s.fault is None for s in self._servos)
+
+    def _start_exchange(self, loop: asyncio.AbstractEventLoop, prefix: bytes) -> _Exchange:
+        """Send ``prefix`` (the goal SYNC WRITE, or nothing) and the prepared (FAST) SYNC READ in one write
+        and collect the reply on the loop (``loop.add_reader``) until it is complete or its reply timeout
+        passes; the exchange then takes its outcome into the bus state (:meth:`_absorb`), releases the
+        port lock (which the caller holds) and settles ``result``.
+
+        Loop cost: one ``os.write``, one ``os.read`` per chunk that arrives and the parse (tens of us for 5
+        servos); no thread hand-off. A port error marks the port failed (the worker reopens it)."""
+        link = self._link
+        assert link is not None
+        fd = link.fd
+        assert fd is not None
+        fast = self._use_fast and self._fast_ok_last
+        ex = _Exchange(self, loop, fd, fast)
+        _drain(fd)
+        self._stats.direct_cycles += 1
+        ex.t0 = self._clock.now()
+        try:
+            os.write(fd, prefix + self._direct_read_packet[fast])
+        except OSError:
+            ex.finish(port_ok=False)
+            return ex
+        if prefix:
+            self._stats.goals_written += 1
+        loop.add_reader(fd, ex.on_readable)
+        ex.handle = loop.call_later(link.reply_timeout_s(self._direct_reply_bytes[fast]), ex.on_timeout)
+        return ex
+
+    def _finish_exchange(self, ex: _Exchange, port_ok: bool) -> ServoReading:
+        """The outcome of a direct exchange into the bus state (the port lock is still held)."""
+        servos = self._servos
+        t1 = self._clock.now()
+        statuses: list[ServoStatus] | None
+        answers, corrupt = ex.answers, ex.corrupt
+        if not port_ok:
+            statuses = [ServoStatus(s.sid, None, 0, "port") for s in servos]
+        elif ex.fast and (corrupt or len(answers) < len(servos)):
+            statuses = None
+        else:
+            statuses = []
+            for s in servos:
+                a = answers.get(s.sid)
+                if a is not None:
+                    statuses.append(ServoStatus(s.sid, a.data, a.error, None))
+                else:
+                    statuses.append(ServoStatus(s.sid, None, 0, "crc" if s.sid in corrupt else "timeout"))
+        return self._absorb(list(servos), statuses, ex.fast, ex.t0, t1)
 
     def _run_read_job(self, job: _ReadJob) -> None:
         try:
@@ -925,17 +1134,22 @@ class DynamixelBus:
                 loop.call_soon_threadsafe(fn, *args)
 
     def _write_cycle(self) -> None:
+        """The worker's goal write (a newer goal replaces one not yet sent)."""
         self._write_posted = False
+        self._send_goals(self._goal_packet())
+
+    def _goal_packet(self) -> bytes | None:
+        """The SYNC WRITE of the mailbox's goals after the software clamp to the joint limits, the per-tick
+        rate limit and NaN replacement (counted), or None when nothing is to be sent (no goal yet, port
+        down, safe state or fault: the goals are held). Called by the port lock's holder."""
         goals = self._goal_slot
-        link = self._link
-        if goals is None or link is None or self._port_failed:
-            return
+        if goals is None or self._link is None or self._port_failed:
+            return None
         stats = self._stats
         if self._safe_state or self._state is HealthState.FAULT:
             stats.goals_held += 1
-            return
-        params: list[int] = []
-        n = 0
+            return None
+        values: list[tuple[int, int]] = []
         for s, g in zip(self._servos, goals, strict=True):
             if not math.isfinite(g):
                 g = s.goal_rad
@@ -959,14 +1173,19 @@ class DynamixelBus:
                 continue
             raw = s.units.position_raw(g)
             raw = s.raw_lo if raw < s.raw_lo else s.raw_hi if raw > s.raw_hi else raw
-            raw &= 0xFFFFFFFF
-            params += (s.sid, raw & 0xFF, (raw >> 8) & 0xFF, (raw >> 16) & 0xFF, raw >> 24)
-            n += 1
-        if n:
-            if link.sync_write(self._goal_item.address, self._goal_item.size, params, n):
-                stats.goals_written += 1
-            else:
-                self._on_port_error(self._clock.now())
+            values.append((s.sid, raw))
+        if not values:
+            return None
+        return wire.sync_write_packet(self._goal_item.address, self._goal_item.size, values)
+
+    def _send_goals(self, packet: bytes | None) -> None:
+        link = self._link
+        if packet is None or link is None:
+            return
+        if link.write_raw(packet):
+            self._stats.goals_written += 1
+        else:
+            self._on_port_error(self._clock.now())
 
     def _servo_failed(self, s: _Servo, reason: str, now: float) -> None:
         self._stats.failures_by_servo[s.sid] += 1
@@ -1214,6 +1433,13 @@ class DynamixelBus:
                 port=self._settings.port,
                 stop=self._settings.stop_torque,
             )
+
+
+def _drain(fd: int) -> None:
+    """Discard what the port holds before a direct cycle (a late reply to an earlier one)."""
+    with contextlib.suppress(OSError):
+        while os.read(fd, DIRECT_READ_CHUNK_BYTES):
+            pass
 
 
 def status_port_failed(statuses: Sequence[ServoStatus]) -> bool:

@@ -176,6 +176,30 @@ class SdkLink:
             return False
         return True
 
+    @property
+    def fd(self) -> int | None:
+        """The open port's file descriptor (non-blocking, as pyserial opens it), or None when closed.
+
+        For the bus's direct cycles on the event loop (:mod:`drivers.dynamixel.wire` builds and parses
+        their packets); only whoever holds the bus's port lock may use it."""
+        ser = self.port.ser if self._open else None
+        fd = getattr(ser, "fd", None)
+        return fd if isinstance(fd, int) else None
+
+    def reply_timeout_s(self, reply_bytes: int) -> float:
+        """How long a reply of ``reply_bytes`` bytes may take after the instruction left: its byte
+        times plus the hot reply window (the same rule as :meth:`Port.setPacketTimeout`)."""
+        port = self.port
+        return float(port.tx_time_per_byte * reply_bytes + self._hot_window_ms) / MS_PER_S
+
+    def write_raw(self, packet: bytes) -> bool:
+        """Send a prepared packet (no reply expected). False when the port failed."""
+        try:
+            self.port.ser.write(packet)
+        except (serial.SerialException, OSError, AttributeError):
+            return False
+        return True
+
     def set_reply_window(self, reply_window_s: float) -> None:
         """The hot loop's reply window [s] (single-servo calls use at least CONFIG_REPLY_WINDOW_S)."""
         self._hot_window_ms = reply_window_s * MS_PER_S

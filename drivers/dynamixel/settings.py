@@ -32,6 +32,7 @@ RETURN_DELAY_MAX_US = 508
 """Return Delay Time's top value 254 x 2 us (e-Manual)."""
 
 FAST_SYNC_READ_CHOICES = ("auto", "always", "never")
+HOT_CYCLE_CHOICES = ("loop", "worker")
 STOP_TORQUE_CHOICES = ("off", "hold")
 FAULT_ACTION_CHOICES = ("torque_off", "hold")
 LATENCY_CHECK_CHOICES = ("warn", "fail", "ignore")
@@ -71,6 +72,8 @@ class DynamixelBusSettings:
     goal_rate_max_rad_s: tuple[float, ...]
     return_delay_time_us: int
     fast_sync_read: str
+    hot_cycle: str
+    read_ahead: bool
     reply_timeout_s: float
     read_wait_timeout_s: float
     retry_period_s: float
@@ -235,6 +238,8 @@ _PLAIN_KEYS: dict[str, Callable[[Any], Any]] = {
     "baud_rate": _baud,
     "return_delay_time_us": _return_delay,
     "fast_sync_read": _choice(FAST_SYNC_READ_CHOICES),
+    "hot_cycle": _choice(HOT_CYCLE_CHOICES),
+    "read_ahead": _flag,
     "reply_timeout_s": _number(gt=0.0, le=1.0),
     "read_wait_timeout_s": _number(gt=0.0, le=1.0),
     "retry_period_s": _number(gt=0.0),

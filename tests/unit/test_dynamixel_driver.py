@@ -337,9 +337,21 @@ def test_goals_are_clamped_to_the_joint_limits_rate_limited_per_tick_and_never_n
 # ------------------------------------------------------------------------------------------------
 # Faults
 # ------------------------------------------------------------------------------------------------
-def test_a_servo_silent_for_one_second_degrades_then_faults_frees_the_haptic_device_and_recovers() -> None:
+HOT_CYCLES = [
+    pytest.param({"hot_cycle": "loop", "read_ahead": True}, id="loop-read-ahead"),
+    pytest.param({"hot_cycle": "loop", "read_ahead": False}, id="loop"),
+    pytest.param({"hot_cycle": "worker", "read_ahead": False}, id="worker"),
+]
+"""The three ways a healthy bus runs its hot cycle (devices.*.hot_cycle, read_ahead); faults must look
+the same through each."""
+
+
+@pytest.mark.parametrize("hot", HOT_CYCLES)
+def test_a_servo_silent_for_one_second_degrades_then_faults_frees_the_haptic_device_and_recovers(
+    hot: dict[str, Any],
+) -> None:
     async def body() -> None:
-        async with emulated() as (emu, bus, clock):
+        async with emulated(**hot) as (emu, bus, clock):
             home = [0.0] * 5
             await ticks(bus, clock, 10, home)
             t_silent = clock.now()
@@ -386,9 +398,10 @@ def test_the_arm_bus_holds_its_last_goal_in_fault_and_keeps_torque_on() -> None:
     run(body())
 
 
-def test_crc_errors_mark_only_that_servo_stale_and_it_recovers_when_they_stop() -> None:
+@pytest.mark.parametrize("hot", HOT_CYCLES)
+def test_crc_errors_mark_only_that_servo_stale_and_it_recovers_when_they_stop(hot: dict[str, Any]) -> None:
     async def body() -> None:
-        async with emulated() as (emu, bus, clock):
+        async with emulated(**hot) as (emu, bus, clock):
             await ticks(bus, clock, 5)
             emu.set_fault(1, "crc")
             await tick_until(bus, clock, lambda r: "servo id 1 (j1): crc" in (bus.health().error or ""))
@@ -397,6 +410,65 @@ def test_crc_errors_mark_only_that_servo_stale_and_it_recovers_when_they_stop() 
             assert not r.valid
             emu.set_fault(1, None)
             await tick_until(bus, clock, lambda r: r.valid and bus.health().state is HealthState.OK)
+
+    run(body())
+
+
+@pytest.mark.parametrize("hot", HOT_CYCLES)
+def test_a_healthy_bus_cycles_on_the_event_loop_a_degraded_one_on_its_worker(hot: dict[str, Any]) -> None:
+    async def body() -> None:
+        async with emulated(**hot) as (emu, bus, clock):
+            # given a healthy bus: every cycle is direct (on the loop) unless hot_cycle is worker
+            await ticks(bus, clock, 20, [0.0] * 5)
+            s0 = bus.statistics()
+            if hot["hot_cycle"] == "loop":
+                assert s0.direct_cycles >= 20 and s0.cycles - s0.direct_cycles <= 1, s0
+            else:
+                assert s0.direct_cycles == 0 and s0.cycles >= 20
+            # when a servo goes silent: cycles move to the worker, which probes it
+            emu.set_fault(2, "silent")
+            await tick_until(bus, clock, lambda r: bus.health().state is HealthState.DEGRADED, [0.0] * 5)
+            await ticks(bus, clock, 10, [0.0] * 5)
+            s1 = bus.statistics()
+            assert s1.cycles - s0.cycles >= 10
+            assert s1.direct_cycles - s0.direct_cycles <= 2, "a degraded bus cycles on its worker"
+            assert s1.probes > s0.probes
+            # then when it answers again the bus is ok and (hot_cycle loop) cycles return to the loop
+            emu.set_fault(2, None)
+            await tick_until(
+                bus, clock, lambda r: r.valid and bus.health().state is HealthState.OK, [0.0] * 5
+            )
+            await ticks(bus, clock, 10, [0.0] * 5)
+            s2 = bus.statistics()
+            # (a cycle may still meet the worker busy with its upkeep and run there: most, not all)
+            expected_direct = 7 if hot["hot_cycle"] == "loop" else 0
+            assert s2.direct_cycles - s1.direct_cycles >= expected_direct
+
+    run(body())
+
+
+@pytest.mark.parametrize("read_ahead", [True, False])
+def test_a_read_after_a_goal_write_is_taken_after_that_write(read_ahead: bool) -> None:
+    async def body() -> None:
+        async with emulated(hot_cycle="loop", read_ahead=read_ahead) as (_emu, bus, clock):
+            await ticks(bus, clock, 5, [0.0] * 5)
+            for _ in range(20):
+                # when goals are written, then read (the daemon's order across two ticks)
+                t_write = clock.now()
+                await bus.write_goals(np.zeros(5))
+                await clock.sleep_until(clock.now() + TICK_S)
+                r = await bus.read()
+                # then the reading was taken after the write (its stamp is the exchange's midpoint)
+                assert r.valid and t_write <= r.stamp_s <= clock.now()
+            # and a read-ahead nobody consumed is superseded by the next write, never returned stale
+            # (a goal within one tick's rate limit, reached by the plant within the 0.3 s wait)
+            await bus.write_goals(np.full(5, 0.005))
+            await clock.sleep_until(clock.now() + 0.3)
+            t_write = clock.now()
+            await bus.write_goals(np.full(5, 0.005))
+            r = await bus.read()
+            assert r.stamp_s >= t_write
+            assert np.all(np.abs(r.position_rad - 0.005) < 0.002), r.position_rad
 
     run(body())
 

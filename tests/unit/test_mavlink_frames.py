@@ -109,7 +109,8 @@ def test_euler_map_agrees_with_the_quaternion_map(
     q_wxyz = (q[3], q[0], q[1], q[2])
     via_quaternion = quaternion_to_euler_zyx(quaternion_world_to_px4(q_wxyz, frame))
     direct = euler_world_to_px4((roll, pitch, yaw), frame)
-    assert direct[0] == pytest.approx(via_quaternion[0], abs=1e-7)
+    # (roll and yaw compared modulo 2 pi: -pi and pi are the same angle)
+    assert wrap_pi(direct[0] - via_quaternion[0]) == pytest.approx(0.0, abs=1e-7)
     assert direct[1] == pytest.approx(via_quaternion[1], abs=1e-7)
     assert wrap_pi(direct[2] - via_quaternion[2]) == pytest.approx(0.0, abs=1e-7)
 
