@@ -18,6 +18,12 @@ Printed per control rate (no assertion; benchmarks measure and print):
   the part the code controls.
 * the setpoint rate counted by the emulator over the run, and its error against the configured rate.
 
+Each control rate runs three cases: ``sync none`` with 120 Hz mocap (the default config: free-running
+ticks), ``sync mocap`` with mocap at the control rate (rates.control_sync: mocap, the control task's
+deadlines phase-locked to the poses' arrivals, teleopd.scheduler) and ``sync mocap`` with 120 Hz mocap
+(incommensurate: no lock, the rate must stay put). The loop is teleopd's real-clock loop
+(``realtime_event_loop``).
+
 Run: ``.venv/bin/python bench/autopilot_link.py [--duration-s 5] [--rates 250 500]``. The machine may be
 shared: say so when quoting figures.
 """
@@ -38,7 +44,7 @@ import numpy as np
 from drivers.emulators.px4 import Px4Emulator
 from drivers.mavlink.autopilot import MavlinkAutopilot
 from drivers.mavlink.settings import parse_mavlink_settings
-from teleopd.clock import MonotonicClock
+from teleopd.clock import MonotonicClock, realtime_event_loop
 from teleopd.config import load_raw
 from teleopd.core import ControlCore, ControlInputs
 from teleopd.messages import AttitudeSetpoint
@@ -79,7 +85,7 @@ def _q(xs: list[float], p: int) -> float:
     return statistics.quantiles(xs, n=100)[p - 1] if len(xs) >= 2 else float("nan")
 
 
-async def measure(control_hz: int, duration_s: float, mocap_hz: float) -> dict[str, float]:
+async def measure(control_hz: int, duration_s: float, mocap_hz: float, sync: str) -> dict[str, float]:
     clock = MonotonicClock()
     params = build_params(load_raw())
     port = _free_udp_port()
@@ -144,8 +150,19 @@ async def measure(control_hz: int, duration_s: float, mocap_hz: float) -> dict[s
             t += 1.0 / mocap_hz
             await clock.sleep_until(t)
 
+    def phase_ref() -> float | None:
+        sample = mocap.latest
+        return None if sample is None else sample.arrival_s + params.control_sync_delay_s
+
     scheduler = Scheduler(clock, control_hz)
-    scheduler.add("control", control_hz, control_tick, priority=1)
+    scheduler.add(
+        "control",
+        control_hz,
+        control_tick,
+        priority=1,
+        phase_ref=phase_ref if sync == "mocap" else None,
+        max_slew=params.control_sync_slew,
+    )
     try:
         async with asyncio.TaskGroup() as tg:
             tasks = [tg.create_task(mocap_source()), *scheduler.start(tg)]
@@ -230,14 +247,17 @@ def main() -> None:
             f"one ATTITUDE received p50 {m['recv_p50_us']:.1f} us, p99 {m['recv_p99_us']:.1f} us"
         )
     for rate in args.rates:
-        r = asyncio.run(measure(rate, args.duration_s, args.mocap_hz))
-        print(
-            f"control {r['control_hz']:4.0f} Hz: mocap arrival -> setpoint on wire "
-            f"p50 {r['arrival_p50_ms']:.3f} ms, p99 {r['arrival_p99_ms']:.3f} ms (n={r['samples']:.0f}); "
-            f"tick -> on wire p50 {r['tick_p50_ms']:.3f} ms, p99 {r['tick_p99_ms']:.3f} ms; "
-            f"setpoint rate {r['rate_hz']:.1f} Hz ({r['rate_error_pct']:+.2f} %), overruns "
-            f"{r['overruns']:.0f}, tick lateness p99 {r['lateness_p99_ms']:.3f} ms"
-        )
+        for sync, mocap_hz in (("none", args.mocap_hz), ("mocap", float(rate)), ("mocap", args.mocap_hz)):
+            with asyncio.Runner(loop_factory=realtime_event_loop) as runner:
+                r = runner.run(measure(rate, args.duration_s, mocap_hz, sync))
+            print(
+                f"control {r['control_hz']:4.0f} Hz, sync {sync:5s}, mocap {mocap_hz:5.0f} Hz: "
+                "arrival -> wire "
+                f"p50 {r['arrival_p50_ms']:.3f} ms, p99 {r['arrival_p99_ms']:.3f} ms (n={r['samples']:.0f}); "
+                f"tick -> wire p50 {r['tick_p50_ms']:.3f} ms, p99 {r['tick_p99_ms']:.3f} ms; "
+                f"setpoint rate {r['rate_hz']:.1f} Hz ({r['rate_error_pct']:+.2f} %), overruns "
+                f"{r['overruns']:.0f}, tick lateness p99 {r['lateness_p99_ms']:.3f} ms"
+            )
 
 
 if __name__ == "__main__":

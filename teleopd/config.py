@@ -31,6 +31,8 @@ DEFAULT_CONFIG_PATH = DEFAULT_CONFIG_DIR / "default.yaml"
 SCENARIO_DIR = DEFAULT_CONFIG_DIR / "scenarios"
 
 MODES = ("proposed", "baseline")
+CONTROL_SYNC_SOURCES = ("none", "mocap")
+"""What the control task's deadlines may be phase-locked to (rates.control_sync)."""
 DRIVERS = {
     "haptic_bus": ("sim", "mock", "dynamixel"),
     "arm_bus": ("sim", "mock", "dynamixel"),
@@ -206,6 +208,9 @@ SCHEMA = Section(
                 "arm_bus_hz": integer(positive=True),
                 "diagnostics_hz": integer(positive=True),
                 "status_hz": integer(positive=True),
+                "control_sync": choice(CONTROL_SYNC_SOURCES),
+                "control_sync_delay_s": number(nonneg=True),
+                "control_sync_slew": number(open01=True),
             }
         ),
         "uam": Section(
@@ -514,6 +519,8 @@ def _check_cross_fields(v: Mapping[str, Any], tree: _Tree, problems: list[str]) 
     with contextlib.suppress(KeyError):
         _check_rates(v, src, problems)
     with contextlib.suppress(KeyError):
+        _check_sync(v, src, problems)
+    with contextlib.suppress(KeyError):
         _check_limits(v, src, problems)
     with contextlib.suppress(KeyError):
         _check_devices(v, src, problems)
@@ -529,6 +536,16 @@ def _check_rates(v: Mapping[str, Any], src: Callable[[str], str], problems: list
                 f"{src('rates.' + key)}: rates.{key}: found {r}, expected a rate that divides "
                 f"rates.base_hz = {base} exactly (e.g. {', '.join(str(d) for d in _divisors(base))})"
             )
+
+
+def _check_sync(v: Mapping[str, Any], src: Callable[[str], str], problems: list[str]) -> None:
+    rates = v["rates"]
+    period_s = 1.0 / rates["control_hz"]
+    if rates["control_sync_delay_s"] >= period_s:
+        problems.append(
+            f"{src('rates.control_sync_delay_s')}: rates.control_sync_delay_s: found "
+            f"{rates['control_sync_delay_s']}, expected less than one control period ({period_s:g} s)"
+        )
 
 
 def _check_limits(v: Mapping[str, Any], src: Callable[[str], str], problems: list[str]) -> None:

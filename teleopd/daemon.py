@@ -156,6 +156,9 @@ class Daemon:
         self._control_box = _ControlMailbox()
         self._mocap: MocapFilterState = mocap_filter_init()
         self._mocap_rejected = 0
+        self._mocap_arrival_s: float | None = None
+        """When the newest valid pose reached the daemon (its clock): the control task's phase reference
+        with rates.control_sync mocap."""
         self._haptic_core: HapticCore | None = None
         self._control_core: ControlCore | None = None
         self._latch = HealthLatch(["haptic_bus", "arm_bus", "autopilot", "mocap"])
@@ -288,7 +291,14 @@ class Daemon:
                 await dev.open()
             p = self.p
             self.scheduler.add("haptic", p.haptic_hz, self._tick_haptic, priority=0)
-            self.scheduler.add("control", p.control_hz, self._tick_control, priority=1)
+            self.scheduler.add(
+                "control",
+                p.control_hz,
+                self._tick_control,
+                priority=1,
+                phase_ref=self._mocap_phase_ref if p.control_sync == "mocap" else None,
+                max_slew=p.control_sync_slew,
+            )
             self.scheduler.add("arm_bus", p.arm_bus_hz, self._tick_arm, priority=2)
             self.scheduler.add("status", p.status_hz, self._tick_status, priority=3)
             self.scheduler.add("diagnostics", p.diagnostics_hz, self._tick_diagnostics, priority=4)
@@ -339,11 +349,17 @@ class Daemon:
                 pose: MocapPose = await self.dev.mocap.wait_pose()
                 send_to_autopilot(pose)  # EKF2's external vision (the driver drops invalid poses)
                 if pose.tracking_valid and bool(np.all(np.isfinite(pose.position_m))):
+                    self._mocap_arrival_s = self.clock.now()
                     self._mocap = mocap_filter_update(
                         self._mocap, pose.stamp_s, pose.position_m, self.p.mocap_filter
                     )
                 else:
                     self._mocap_rejected += 1
+
+    def _mocap_phase_ref(self) -> float | None:
+        """Where control ticks should fall: the newest pose's arrival plus rates.control_sync_delay_s."""
+        arrival = self._mocap_arrival_s
+        return None if arrival is None else arrival + self.p.control_sync_delay_s
 
     async def _tick_haptic(self, deadline_s: float) -> None:
         p = self.p
@@ -570,6 +586,7 @@ class Daemon:
                         "lateness_p99_s": s.lateness_p99_s,
                         "lateness_max_s": s.lateness_max_s,
                         "overruns": s.overruns,
+                        "phase_error_s": s.phase_error_s,
                     }
                     for s in stats
                 },

@@ -1,9 +1,20 @@
 """Fixed-rate tasks on absolute deadlines with overrun accounting (design rule 6).
 
-Each task's k-th deadline is ``t0 + k / rate_hz`` (integer tick counts, so no drift). After a
+Each task's k-th deadline is ``t0 + k / rate_hz + offset`` (integer tick counts, so no drift). After a
 tick the task sleeps until its next deadline; when a tick ran past one or more deadlines those
 cycles are skipped (counted as overruns), never run in a burst. Lateness (wake time minus
 deadline) is kept in a ring buffer per task for the p50/p99/max of :meth:`Scheduler.statistics`.
+
+Phase lock (``phase_ref``): a task may follow a reference event, e.g. the control task the mocap poses'
+arrivals, so that a pose is used right after it arrives rather than up to a period later. After each
+tick the task asks ``phase_ref()`` for the time its ticks should fall on (the newest event plus a
+margin); for a new reference it takes the phase error (that time against the deadline grid, modulo
+one period, in [-period/2, period/2)) and moves ``offset`` toward it by at most ``max_slew`` periods.
+Deadlines stay evenly spaced except for those bounded steps, so the rate changes by at most
+``max_slew`` for one period and the mean rate is the configured one. The grid locks when the reference
+rate divides the task rate (a pose every tick or every n-th tick); otherwise the error wraps around and
+the offset only wanders within its bound (no lock, no harm). Pure arithmetic on the injected clock:
+the virtual clock runs it deterministically.
 """
 
 from __future__ import annotations
@@ -20,6 +31,14 @@ from teleopd.ports import Clock
 TickFn = Callable[[float], Awaitable[None]]
 """A task body: called with its deadline (s, daemon clock); may await I/O with timeouts."""
 
+PhaseRef = Callable[[], "float | None"]
+"""Where a phase-locked task's ticks should fall [s, daemon clock]: the newest reference event plus its
+margin, or None while there is none."""
+
+PHASE_GAIN = 0.5
+"""Fraction of the phase error corrected per reference event (before the ``max_slew`` bound): a first-
+order loop that settles in a few events once the bound stops limiting it."""
+
 
 @dataclass(frozen=True)
 class TaskStatistics:
@@ -35,14 +54,30 @@ class TaskStatistics:
     overruns: int
     """Deadlines skipped because a tick ran past them, since start."""
     ticks: int
+    phase_error_s: float | None = None
+    """Phase-locked tasks: the latest phase error [s] (reference time minus deadline grid, wrapped to
+    half a period; near 0 when locked); None for a task without ``phase_ref``."""
 
 
 class _TaskState:
-    def __init__(self, name: str, rate_hz: float, tick: TickFn, priority: int, window: int) -> None:
+    def __init__(
+        self,
+        name: str,
+        rate_hz: float,
+        tick: TickFn,
+        priority: int,
+        window: int,
+        phase_ref: PhaseRef | None,
+        max_slew: float,
+    ) -> None:
         self.name = name
         self.rate_hz = rate_hz
         self.tick = tick
         self.priority = priority
+        self.phase_ref = phase_ref
+        self.max_slew = max_slew
+        self.offset_s = 0.0
+        self.phase_error_s: float | None = None
         # Plain lists (a store costs a fraction of a numpy item store); numpy at statistics() time.
         self.lateness = [0.0] * window
         self.wake_times = [0.0] * window
@@ -60,13 +95,27 @@ class Scheduler:
         self._window = window
         self._t0: float | None = None
 
-    def add(self, name: str, rate_hz: float, tick: TickFn, *, priority: int = 0) -> None:
-        """Register a task; ``rate_hz`` must divide the base rate (validated at config load too)."""
+    def add(
+        self,
+        name: str,
+        rate_hz: float,
+        tick: TickFn,
+        *,
+        priority: int = 0,
+        phase_ref: PhaseRef | None = None,
+        max_slew: float = 0.005,
+    ) -> None:
+        """Register a task; ``rate_hz`` must divide the base rate (validated at config load too).
+
+        ``phase_ref``/``max_slew``: phase-lock the task's deadlines to a reference (module docstring);
+        ``max_slew`` is the largest step per reference event as a fraction of the period, in (0, 0.5)."""
         if rate_hz <= 0 or not math.isclose((self._base_hz / rate_hz) % 1.0, 0.0, abs_tol=1e-9):
             raise ValueError(
                 f"task {name!r}: rate {rate_hz} Hz does not divide the base rate {self._base_hz}"
             )
-        self._tasks.append(_TaskState(name, rate_hz, tick, priority, self._window))
+        if not 0.0 < max_slew < 0.5:
+            raise ValueError(f"task {name!r}: max_slew {max_slew} is not in (0, 0.5)")
+        self._tasks.append(_TaskState(name, rate_hz, tick, priority, self._window, phase_ref, max_slew))
 
     def start(self, tg: asyncio.TaskGroup) -> list[asyncio.Task[None]]:
         """Start every task in ``tg``; all share one start time so their deadlines line up."""
@@ -83,10 +132,13 @@ class Scheduler:
         wake_times = task.wake_times
         tick = task.tick
         priority = task.priority
+        phase_ref = task.phase_ref
+        max_step = task.max_slew * period
+        last_ref: float | None = None
         k = 0
         with clock.participant():
             while True:
-                deadline = t0 + k * period
+                deadline = t0 + k * period + task.offset_s
                 await clock.sleep_until(deadline, priority)
                 woke = clock.now()
                 i = task.count % window
@@ -96,11 +148,20 @@ class Scheduler:
                 task.count += 1
                 await tick(deadline)
                 k += 1
+                if phase_ref is not None:
+                    ref = phase_ref()
+                    if ref is not None and ref != last_ref:
+                        last_ref = ref
+                        error = phase_error(ref, t0 + task.offset_s, period)
+                        task.phase_error_s = error
+                        step = PHASE_GAIN * error
+                        task.offset_s += max(-max_step, min(max_step, step))
                 done = clock.now()
                 # Skip (never burst) the deadlines that passed while the tick ran.
-                next_deadline = t0 + k * period
+                grid0 = t0 + task.offset_s
+                next_deadline = grid0 + k * period
                 if done > next_deadline:
-                    skipped = math.floor((done - t0) / period) - k + 1
+                    skipped = math.floor((done - grid0) / period) - k + 1
                     if skipped > 0:
                         task.overruns += skipped
                         k += skipped
@@ -111,7 +172,11 @@ class Scheduler:
         for task in self._tasks:
             n = min(task.count, self._window)
             if n == 0:
-                out.append(TaskStatistics(task.name, 0.0, task.rate_hz, 0.0, 0.0, 0.0, task.overruns, 0))
+                out.append(
+                    TaskStatistics(
+                        task.name, 0.0, task.rate_hz, 0.0, 0.0, 0.0, task.overruns, 0, task.phase_error_s
+                    )
+                )
                 continue
             lat = np.array(task.lateness[:n])
             wakes = np.array(task.wake_times[:n])
@@ -128,6 +193,13 @@ class Scheduler:
                     lateness_max_s=float(np.max(lat)),
                     overruns=task.overruns,
                     ticks=task.count,
+                    phase_error_s=task.phase_error_s,
                 )
             )
         return out
+
+
+def phase_error(ref_s: float, grid0_s: float, period_s: float) -> float:
+    """Where ``ref_s`` falls against the grid ``grid0_s + k * period_s`` [s], wrapped into
+    [-period_s / 2, period_s / 2): positive when the reference is later than the nearest deadline."""
+    return (ref_s - grid0_s + 0.5 * period_s) % period_s - 0.5 * period_s

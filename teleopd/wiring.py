@@ -65,6 +65,10 @@ class RuntimeParams:
     arm_bus_hz: int
     diagnostics_hz: int
     status_hz: int
+    control_sync: str
+    """rates.control_sync: ``none`` or ``mocap`` (phase-lock the control task to pose arrivals)."""
+    control_sync_delay_s: float
+    control_sync_slew: float
     recorder_queue_size: int
     service: ServiceParams
     sim: Any
@@ -179,6 +183,9 @@ def build_params(raw: RawConfig) -> RuntimeParams:
         arm_bus_hz=rates["arm_bus_hz"],
         diagnostics_hz=rates["diagnostics_hz"],
         status_hz=rates["status_hz"],
+        control_sync=rates["control_sync"],
+        control_sync_delay_s=rates["control_sync_delay_s"],
+        control_sync_slew=rates["control_sync_slew"],
         recorder_queue_size=v["recorder"]["queue_size"],
         service=ServiceParams(**v["service"]),
         sim=sim_params(raw),

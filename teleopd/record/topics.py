@@ -184,6 +184,10 @@ TOPIC_SCHEMAS: dict[str, JsonSchema] = {
                         "lateness_p99_s": number("99th percentile lateness [s]"),
                         "lateness_max_s": number("maximum lateness [s]"),
                         "overruns": integer("missed deadlines since start"),
+                        "phase_error_s": number(
+                            "phase-locked task (rates.control_sync): latest phase error [s]; null otherwise",
+                            nullable=True,
+                        ),
                     }
                 ),
                 "per task name",

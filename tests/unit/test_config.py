@@ -89,6 +89,13 @@ def test_set_override_wins_over_files(tmp_path: Path) -> None:
         ("observers:\n  detection:\n    nu: 1.0\n", "observers.detection.nu", "open interval (0, 1)"),
         ("observers:\n  control:\n    nu: 0\n", "observers.control.nu", "open interval (0, 1)"),
         ("rates:\n  control_hz: 300\n", "rates.control_hz", "divides rates.base_hz"),
+        ("rates:\n  control_sync: vicon\n", "rates.control_sync", "one of 'none', 'mocap'"),
+        (
+            "rates:\n  control_sync_delay_s: 0.004\n",
+            "rates.control_sync_delay_s",
+            "less than one control period",
+        ),
+        ("rates:\n  control_sync_slew: 0\n", "rates.control_sync_slew", "open interval (0, 1)"),
         ("mode: fast\n", "mode", "one of 'proposed', 'baseline'"),
         ("devices:\n  mocap: {driver: vicon}\n", "devices.mocap.driver", "expected one of"),
         ("uam:\n  teleop:\n    axis_map: [0, 0, 1]\n", "uam.teleop.axis_map", "a permutation"),

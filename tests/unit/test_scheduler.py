@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import math
+from collections.abc import Callable
 
 import pytest
 
 from teleopd.clock import VirtualClock
-from teleopd.scheduler import Scheduler
+from teleopd.scheduler import Scheduler, phase_error
 
 
 async def run_for(clock: VirtualClock, sched: Scheduler, t_end: float) -> None:
@@ -109,3 +111,76 @@ def test_equal_deadlines_wake_in_priority_order() -> None:
 
     asyncio.run(all_tasks())
     assert order == [1, 2, 3]
+
+
+# ------------------------------------------------------------------------------------------------
+# Phase lock (rates.control_sync)
+# ------------------------------------------------------------------------------------------------
+def events_every(
+    period_s: float, phase_s: float, clock: VirtualClock, delay_s: float
+) -> Callable[[], float | None]:
+    """A phase reference: the newest event (at phase_s + j * period_s) at or before now, plus delay_s."""
+
+    def ref() -> float | None:
+        now = clock.now()
+        if now < phase_s:
+            return None
+        j = math.floor((now - phase_s) / period_s + 1e-9)
+        return phase_s + j * period_s + delay_s
+
+    return ref
+
+
+@pytest.mark.parametrize("ref_hz", [250.0, 125.0])
+def test_a_phase_locked_task_settles_its_ticks_right_after_each_reference_event(ref_hz: float) -> None:
+    # given a 250 Hz task and events at 250 Hz (or every other tick) 1.3 ms off its grid
+    clock = VirtualClock()
+    sched = Scheduler(clock, 500)
+    times: list[float] = []
+
+    async def tick(deadline: float) -> None:
+        times.append(clock.now())
+
+    delay = 0.0003
+    sched.add("control", 250, tick, phase_ref=events_every(1 / ref_hz, 0.0013, clock, delay), max_slew=0.005)
+    asyncio.run(run_for(clock, sched, 4.0))
+    # then after settling every event is followed by a tick delay_s later (to 1 us); at 125 Hz the
+    # tick between two events falls one period after that
+    per_event = round(250 / ref_hz)
+    offsets = [(t - 0.0013) % (1 / ref_hz) for t in times if t > 2.0]
+    on_event = [o for o in offsets if abs(o - delay) < 1e-6]
+    between = [o for o in offsets if abs(o - delay - 0.004) < 1e-6]
+    assert len(on_event) + len(between) == len(offsets), offsets[:10]
+    assert abs(len(on_event) * per_event - len(offsets)) <= per_event
+    # and the ticks stayed evenly spaced within the slew bound, none skipped
+    gaps = [b - a for a, b in itertools.pairwise(times)]
+    assert max(gaps) <= 0.004 * 1.005 + 1e-12 and min(gaps) >= 0.004 * 0.995 - 1e-12
+    stats = sched.statistics()[0]
+    assert stats.overruns == 0 and abs(stats.phase_error_s or 1.0) < 1e-6
+
+
+def test_an_incommensurate_reference_never_locks_and_leaves_the_mean_rate_alone() -> None:
+    # given a 250 Hz task and 120 Hz events (OptiTrack's default rate: 250 / 120 is not an integer)
+    clock = VirtualClock()
+    sched = Scheduler(clock, 500)
+    times: list[float] = []
+
+    async def tick(deadline: float) -> None:
+        times.append(clock.now())
+
+    sched.add("control", 250, tick, phase_ref=events_every(1 / 120, 0.0, clock, 0.0003), max_slew=0.005)
+    asyncio.run(run_for(clock, sched, 20.0))
+    # then every gap is within the slew bound and the mean rate is the configured one (to 0.05 %)
+    gaps = [b - a for a, b in itertools.pairwise(times)]
+    assert max(gaps) <= 0.004 * 1.005 + 1e-12 and min(gaps) >= 0.004 * 0.995 - 1e-12
+    mean_hz = (len(times) - 1) / (times[-1] - times[0])
+    assert mean_hz == pytest.approx(250.0, rel=5e-4)
+
+
+def test_phase_error_is_the_reference_against_the_nearest_deadline_wrapped_to_half_a_period() -> None:
+    assert phase_error(0.0103, 0.0, 0.004) == pytest.approx(-0.0017)  # 10.3 ms vs deadline at 12 ms
+    assert phase_error(0.0093, 0.0, 0.004) == pytest.approx(0.0013)  # vs 8 ms
+    assert phase_error(0.0, 0.001, 0.004) == pytest.approx(-0.001)
+    for k in range(-50, 50):
+        e = phase_error(0.0003 + k * 0.00137, 0.0, 0.004)
+        assert -0.002 <= e < 0.002
