@@ -7,7 +7,8 @@ outside teleopd) with its own simulated world, serving a pty; the daemon (``run_
 Prints the haptic task's achieved rate, its lateness and skipped deadlines, and the bus's counters.
 Asserts nothing (design: benchmarks measure and print).
 
-Usage: ``python bench/haptic_loop.py [--seconds S] [--hot-cycle loop|worker] [--haptic-hz N]``.
+Usage: ``python bench/haptic_loop.py [--seconds S] [--hot-cycle loop|worker] [--haptic-hz N]
+[--others sim|mock]``.
 """
 
 from __future__ import annotations
@@ -59,6 +60,12 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--hot-cycle", choices=["loop", "worker"], default="loop")
     ap.add_argument("--haptic-hz", type=int, default=None, help="default: config's rates.haptic_hz")
+    ap.add_argument(
+        "--others",
+        choices=["sim", "mock"],
+        default="sim",
+        help="the other devices: sim (this process runs a simulated world for them) or mock (static)",
+    )
     args = ap.parse_args()
     proc = subprocess.Popen(
         [sys.executable, "-c", EMULATOR_SCRIPT], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
@@ -73,6 +80,8 @@ def main() -> None:
                 f"devices.haptic_bus.hot_cycle={args.hot_cycle}",
                 f"service.control_socket={Path(d) / 'control.sock'}",
             ]
+            if args.others == "mock":
+                overrides += [f"devices.{d}.driver=mock" for d in ("arm_bus", "autopilot", "mocap")]
             if args.haptic_hz is not None:
                 overrides.append(f"rates.haptic_hz={args.haptic_hz}")
             result = run_daemon(overrides=overrides, out=out, duration_s=args.seconds)

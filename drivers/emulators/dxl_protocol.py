@@ -17,9 +17,10 @@ Everything here is pure (no I/O, no clock): the emulator passes the time into :c
 
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
 from enum import IntEnum
+
+from drivers.dynamixel import wire
 
 HEADER = b"\xff\xff\xfd\x00"
 """The four bytes opening every Protocol 2.0 packet (three header bytes and the reserved 0x00)."""
@@ -80,38 +81,9 @@ class ErrorNumber(IntEnum):
     ACCESS = 7
 
 
-def _make_crc_table() -> tuple[int, ...]:
-    """The 256-entry table of the non-reflected CRC-16 with polynomial 0x8005."""
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x8005) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _make_crc_table()
-
-_CRC_TABLE_16 = [((th & 0xFF) << 8) ^ _CRC_TABLE[lo ^ (th >> 8)] for th in _CRC_TABLE for lo in range(256)]
-"""The same CRC over 16 bits at once: entry ``crc ^ word`` (word = two data bytes, big-endian) is the CRC
-after both bytes (the 16-bit register is shifted out entirely). Three times faster than byte by byte in
-Python; built in ~10 ms at import."""
-
-
-def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
-    """CRC-16 of Protocol 2.0 over ``data``, continuing from ``crc`` (0 for a new packet).
-
-    Returns the 16-bit value (sent low byte first). Pure; ~0.06 us per byte, fine in the hot loop.
-    """
-    n = len(data)
-    if n > 1:
-        table = _CRC_TABLE_16
-        for word in struct.unpack_from(f">{n >> 1}H", data):
-            crc = table[crc ^ word]
-    if n & 1:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ data[n - 1]) & 0xFF]
-    return crc
+crc16 = wire.crc16
+"""CRC-16 of Protocol 2.0 (the driver's, drivers.dynamixel.wire: it is checked there against the SDK's own
+packets, and the SDK's CRC checks every reply of this emulator in the driver's tests)."""
 
 
 def stuff(body: bytes | bytearray) -> bytes:

@@ -48,13 +48,15 @@ def sdk_bytes(call: str, *args: Any) -> bytes:
     return port.sent[-1]
 
 
-def test_crc_matches_the_protocol_check_value_and_an_independent_implementation() -> None:
-    # given the fact sheet's check value (ping of id 1) and the emulator's own CRC
+def test_crc_matches_the_protocol_check_value_and_the_sdks_crc() -> None:
+    # given the fact sheet's check value (ping of id 1) and dynamixel-sdk's own CRC routine
     assert wire.instruction_packet(1, 0x01, b"") == bytes.fromhex("FFFFFD0001030001194E")
+    sdk = PacketHandler(2.0)
     rng = random.Random(0)
     for n in range(0, 90):
         data = bytes(rng.randrange(256) for _ in range(n))
-        assert wire.crc16(data) == emulator_crc16(data)
+        assert wire.crc16(data) == sdk.updateCRC(0, list(data), n)
+        assert wire.crc16(data[n // 2 :], wire.crc16(data[: n // 2])) == wire.crc16(data)  # continues
 
 
 @pytest.mark.parametrize("fast", [False, True])
