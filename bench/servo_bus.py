@@ -6,8 +6,10 @@ Measures and prints (asserts nothing):
   p50 / p99 / max cycle period;
 * paced cycles at a target rate (default 1 kHz, absolute deadlines, missed deadlines skipped as the
   daemon's scheduler does): achieved rate, p99 period, how late each tick woke, deadlines skipped;
-* the event-loop busy time per tick: CPU time of the loop's thread per paced tick, minus the same loop
-  pacing itself with no bus calls (so only what read() + write_goals() cost the loop remains).
+* the event-loop busy time per tick: the wall time the loop spends running callbacks and task steps
+  (every ``asyncio.Handle._run``, timed with ``perf_counter``) per paced tick, minus the same loop
+  pacing itself with no bus calls, so only what read() + write_goals() cost the loop remains. (Not
+  ``thread_time``: on this project's VM it charges ~0.2 ms per tick to a loop that only sleeps.)
 
 The emulator runs in a child process (its own interpreter and GIL, as real servos are outside teleopd),
 serving a pty with the first-order plant. Usage: ``python bench/servo_bus.py [--seconds S] [--rate-hz N]
@@ -29,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from drivers.dynamixel import factory
-from teleopd.clock import MonotonicClock
+from teleopd.clock import MonotonicClock, realtime_event_loop
 from teleopd.config import load_raw
 from teleopd.wiring import RuntimeParams, load_params
 
@@ -96,7 +98,7 @@ async def paced(bus: Any | None, clock: MonotonicClock, seconds: float, rate_hz:
     lateness = []
     invalid = 0
     skipped = 0
-    cpu0 = time.thread_time()
+    busy0 = LOOP_BUSY.seconds
     k = 0
     for _ in range(n):
         await clock.sleep_until(t0 + k * period)
@@ -114,7 +116,7 @@ async def paced(bus: Any | None, clock: MonotonicClock, seconds: float, rate_hz:
         if behind > 0:
             skipped += behind
             k += behind
-    cpu = time.thread_time() - cpu0
+    cpu = LOOP_BUSY.seconds - busy0
     if bus is not None:
         periods = np.diff(starts).tolist()
         print(
@@ -123,6 +125,28 @@ async def paced(bus: Any | None, clock: MonotonicClock, seconds: float, rate_hz:
             f"deadlines skipped {skipped}; invalid readings {invalid}"
         )
     return cpu, n
+
+
+class _LoopBusy:
+    """Sums the wall time of every callback and task step the event loop runs (bench only: it wraps
+    ``asyncio.events.Handle._run``)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        original = asyncio.events.Handle._run
+        perf = time.perf_counter
+
+        def timed(handle: asyncio.Handle) -> None:
+            t0 = perf()
+            try:
+                original(handle)
+            finally:
+                self.seconds += perf() - t0
+
+        asyncio.events.Handle._run = timed  # type: ignore[method-assign]
+
+
+LOOP_BUSY = _LoopBusy()
 
 
 def read_message(stream: Any, key: str) -> Any:
@@ -152,7 +176,7 @@ async def main(seconds: float, rate_hz: float, sync_read: bool) -> None:
             cpu, n = await paced(bus, clock, seconds, rate_hz)
             busy.append((cpu / n - base_cpu / base_n) * 1e6)
         print(
-            f"event-loop busy time per tick (read + write_goals, minus pacing alone): "
+            f"event-loop busy time per tick (callbacks' wall time; read + write_goals, minus pacing alone): "
             f"median {statistics.median(busy):.1f} us over 3 runs ({', '.join(f'{b:.1f}' for b in busy)}); "
             f"pacing alone {base_cpu / base_n * 1e6:.1f} us per tick"
         )
@@ -175,4 +199,5 @@ if __name__ == "__main__":
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--sync-read", action="store_true")
     a = ap.parse_args()
-    asyncio.run(main(a.seconds, a.rate_hz, a.sync_read))
+    with asyncio.Runner(loop_factory=realtime_event_loop) as runner:  # as `teleopd run`
+        runner.run(main(a.seconds, a.rate_hz, a.sync_read))
