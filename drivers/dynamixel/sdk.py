@@ -22,7 +22,7 @@ import contextlib
 import select
 import struct
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import serial  # type: ignore[import-untyped]
 from dynamixel_sdk import (
@@ -106,8 +106,7 @@ class Port(PortHandler):  # type: ignore[misc]
         return data
 
 
-@dataclass(frozen=True)
-class ServoStatus:
+class ServoStatus(NamedTuple):
     """One servo's part of a group read: ``data`` (the raw bytes) when it answered, else ``failure``.
 
     ``error`` is the status error byte (``STATUS_ALERT_BIT`` set: the servo has a hardware error).

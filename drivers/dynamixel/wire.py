@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 HEADER = b"\xff\xff\xfd\x00"
 STUFF_PATTERN = b"\xff\xff\xfd"
@@ -114,6 +114,12 @@ def sync_read_packet(ids: Sequence[int], address: int, length: int, fast: bool) 
 
 def sync_write_packet(address: int, size: int, values: Sequence[tuple[int, int]]) -> bytes:
     """SYNC WRITE (0x83) of one ``size``-byte little-endian value per ``(id, raw)`` (raw as unsigned)."""
+    if size == 4:  # Goal Position: one struct call for all servos
+        flat: list[int] = []
+        for sid, raw in values:
+            flat += (sid, raw & 0xFFFFFFFF)
+        params = _U16.pack(address) + _U16.pack(size) + struct.pack("<" + "BI" * len(values), *flat)
+        return instruction_packet(BROADCAST_ID, INST_SYNC_WRITE, params)
     parts = [_U16.pack(address), _U16.pack(size)]
     for sid, raw in values:
         parts.append(bytes((sid,)))
@@ -131,8 +137,7 @@ def status_reply_bytes(length: int) -> int:
     return FRAME_BYTES + STATUS_LENGTH_OVERHEAD + length
 
 
-@dataclass(frozen=True)
-class Status:
+class Status(NamedTuple):
     """One servo's answer: ``data`` is None when the packet failed its CRC (``error`` is then 0)."""
 
     servo_id: int
@@ -160,8 +165,15 @@ class StatusReader:
 
     def feed(self, chunk: bytes) -> list[Status]:
         buf = self._buf
-        buf += chunk
         out: list[Status] = []
+        if not buf and len(chunk) >= FRAME_BYTES and chunk.startswith(HEADER):
+            # The usual case: the chunk is exactly one whole packet (no copies).
+            total = FRAME_BYTES + _U16.unpack_from(chunk, LENGTH_INDEX)[0]
+            if total == len(chunk) and total <= MAX_PACKET_BYTES:
+                if self._take(chunk, out):
+                    return out
+                chunk = chunk[HEADER_BYTES:]  # resume after the corrupt packet's header
+        buf += chunk
         while True:
             start = buf.find(HEADER)
             if start < 0:
@@ -180,31 +192,47 @@ class StatusReader:
                 continue
             if len(buf) < total:
                 return out
-            packet = bytes(buf[:total])
-            sid = packet[ID_INDEX]
-            if crc16(memoryview(packet)[:-CRC_BYTES]) != _U16.unpack_from(packet, total - CRC_BYTES)[0]:
-                out.append(Status(sid, 0, None))
-                del buf[:HEADER_BYTES]
-                continue
-            del buf[:total]
-            if packet[INSTRUCTION_INDEX] != INST_STATUS:
-                continue  # an instruction packet echoed on a half-duplex line: not ours
-            if sid == BROADCAST_ID and self._fast_length is not None:
-                out.extend(_fast_statuses(packet, self._fast_length))
+            if self._take(bytes(buf[:total]), out):
+                del buf[:total]
             else:
-                out.append(Status(sid, packet[ERROR_INDEX], unstuff(packet[PARAMS_INDEX:-CRC_BYTES])))
+                del buf[:HEADER_BYTES]  # resume after the corrupt packet's header
+
+    def _take(self, packet: bytes, out: list[Status]) -> bool:
+        """Parse one framed ``packet`` into ``out``; False when its CRC failed (a ``data=None`` status
+        naming its id was added, and the caller resumes after its header)."""
+        total = len(packet)
+        sid = packet[ID_INDEX]
+        if crc16(memoryview(packet)[:-CRC_BYTES]) != _U16.unpack_from(packet, total - CRC_BYTES)[0]:
+            out.append(Status(sid, 0, None))
+            return False
+        if total < PARAMS_INDEX + CRC_BYTES or packet[INSTRUCTION_INDEX] != INST_STATUS:
+            return True  # an instruction packet echoed on a half-duplex line: not ours
+        if sid == BROADCAST_ID and self._fast_length is not None:
+            out.extend(_fast_statuses(packet, self._fast_length))
+        else:
+            out.append(Status(sid, packet[ERROR_INDEX], unstuff(packet[PARAMS_INDEX:-CRC_BYTES])))
+        return True
+
+
+_FAST_LAYOUTS: dict[tuple[int, int], struct.Struct] = {}
+
+
+def _fast_layout(count: int, length: int) -> struct.Struct:
+    """``[error, id, data x length, crc16]`` x ``count``, as one struct (memoised)."""
+    key = (count, length)
+    layout = _FAST_LAYOUTS.get(key)
+    if layout is None:
+        layout = _FAST_LAYOUTS[key] = struct.Struct("<" + f"BB{length}sH" * count)
+    return layout
 
 
 def _fast_statuses(packet: bytes, length: int) -> list[Status]:
-    """The per-servo blocks of a FAST SYNC READ reply whose packet CRC was already checked."""
+    """The per-servo blocks of a FAST SYNC READ reply whose packet CRC was already checked (the last
+    block's CRC is the packet's)."""
     step = length + FAST_SERVO_OVERHEAD
-    body = packet[ERROR_INDEX:-CRC_BYTES]
-    # The blocks end with the packet CRC, which the caller sliced off: the last block is 2 bytes short.
-    count = (len(body) + CRC_BYTES) // step
-    if count * step != len(body) + CRC_BYTES:
+    size = len(packet) - ERROR_INDEX
+    count = size // step
+    if count == 0 or count * step != size:
         return [Status(BROADCAST_ID, 0, None)]
-    out = []
-    for k in range(count):
-        at = k * step
-        out.append(Status(body[at + 1], body[at], body[at + 2 : at + 2 + length]))
-    return out
+    v = _fast_layout(count, length).unpack_from(packet, ERROR_INDEX)
+    return [Status(v[k + 1], v[k], v[k + 2]) for k in range(0, 4 * count, 4)]
