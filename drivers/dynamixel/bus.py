@@ -492,6 +492,7 @@ class DynamixelBus:
         self._read_job: _ReadJob | None = None
         self._port_lock = threading.Lock()
         self._exchange: _Exchange | None = None
+        self._drain_before_exchange = True
         """A direct read exchange started behind the last goal write (``read_ahead``), not yet consumed."""
         """Held by whoever uses the port: the worker for each job and its upkeep, the loop for a direct
         cycle. Every piece of bus state below is changed only by the holder."""
@@ -988,6 +989,7 @@ class DynamixelBus:
     # ---------------------------------------------------------------------------------------------
     def _read_cycle(self) -> ServoReading:
         """One read cycle on the worker, through the SDK (the path of a bus with stale servos)."""
+        self._drain_before_exchange = True  # the next direct exchange starts from a clean port
         link = self._link
         clock = self._clock
         t0 = clock.now()
@@ -1083,7 +1085,10 @@ class DynamixelBus:
         assert fd is not None
         fast = self._use_fast and self._fast_ok_last
         ex = _Exchange(self, loop, fd, fast)
-        _drain(fd)
+        if self._drain_before_exchange:
+            # The last exchange (or a worker cycle) ended without its whole reply: a late one may follow.
+            self._drain_before_exchange = False
+            _drain(fd)
         self._stats.direct_cycles += 1
         ex.t0 = self._clock.now()
         try:
@@ -1103,6 +1108,8 @@ class DynamixelBus:
         t1 = self._clock.now()
         statuses: list[ServoStatus] | None
         answers, corrupt = ex.answers, ex.corrupt
+        if not port_ok or corrupt or len(answers) < len(servos):
+            self._drain_before_exchange = True
         if not port_ok:
             statuses = [ServoStatus(s.sid, None, 0, "port") for s in servos]
         elif ex.fast and (corrupt or len(answers) < len(servos)):
