@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
-from teleopd.types import FloatArray
+from teleopd.types import FloatArray, fast_frozen_init
 
 
 class HealthState(StrEnum):
@@ -29,6 +29,7 @@ class HealthState(StrEnum):
 _SEVERITY = {HealthState.OK: 0, HealthState.DEGRADED: 1, HealthState.FAULT: 2, HealthState.LOST: 3}
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class DeviceHealth:
     """Health of one device and, when not ok, what is wrong and what to check."""
@@ -37,6 +38,7 @@ class DeviceHealth:
     error: str | None = None
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class ServoReading:
     """One sync read of a servo bus, all joints at once, SI units, in the joint order of config.
@@ -53,6 +55,7 @@ class ServoReading:
     valid: bool = True
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class AttitudeReading:
     """The autopilot's attitude estimate: ZYX Euler (roll, pitch, yaw) of b in W, and body rates."""
@@ -62,6 +65,7 @@ class AttitudeReading:
     body_rate_rad_s: FloatArray
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class MocapPose:
     """A rigid-body pose from motion capture in W: captured at ``stamp_s``, arrived at ``arrival_s``."""
@@ -73,6 +77,7 @@ class MocapPose:
     tracking_valid: bool = True
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class AttitudeSetpoint:
     """What the control tick sends the autopilot: body rates (b) and total thrust.

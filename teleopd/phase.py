@@ -29,7 +29,7 @@ from enum import StrEnum
 import numpy as np
 
 from teleopd.trajectory.minsnap import MinSnapTrajectory, min_snap_trajectory
-from teleopd.types import FloatArray, all_finite, float_list
+from teleopd.types import FloatArray, all_finite, fast_frozen_init, float_list
 
 
 class Mode(StrEnum):
@@ -54,6 +54,7 @@ class PhaseParams:
     the vehicle's model error) and after each detection."""
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class Detection:
     """One detected extraction: its instant and the UAM state then (W frame)."""
@@ -63,6 +64,7 @@ class Detection:
     v_e_m_s: FloatArray
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class PhaseState:
     phase: Phase
@@ -80,6 +82,7 @@ class PhaseState:
     """Incremented on every phase change, so other loops can see each transition once."""
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class PhaseInputs:
     t_s: float
@@ -94,6 +97,7 @@ class PhaseInputs:
     """False when the UAM state is stale or invalid: no detection, no integration."""
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class PhaseOutputs:
     p_d_m: FloatArray

@@ -15,6 +15,7 @@ still lies within the joint limits.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -88,13 +89,25 @@ def safe_setpoint(
     """
     # Unrolled over the three body axes (a size other than 3 raises ValueError).
     r0, r1, r2 = float_list(body_rate_rad_s)
+    out = safe_setpoint_floats(r0, r1, r2, thrust_n, params)
+    if out is None:
+        return None
+    c0, c1, c2, thrust, clamped = out
+    return np.array([c0, c1, c2]), thrust, clamped
+
+
+def safe_setpoint_floats(
+    r0: float, r1: float, r2: float, thrust_n: float, params: SafetyParams
+) -> tuple[float, float, float, float, bool] | None:
+    """:func:`safe_setpoint` on the three body rates (rad/s) and the thrust (N) as floats: returns
+    ``(rate_x, rate_y, rate_z, thrust_n, clamped)`` or None when not finite. Hot-loop form."""
     if not (math.isfinite(thrust_n) and math.isfinite(r0) and math.isfinite(r1) and math.isfinite(r2)):
         return None
     (lo0, lo1, lo2), (hi0, hi1, hi2) = params._rate_lo, params._rate_hi
     c0, c1, c2 = _clip(r0, lo0, hi0), _clip(r1, lo1, hi1), _clip(r2, lo2, hi2)
     thrust = _clip(thrust_n, params.thrust_min_n, params.thrust_max_n)
     clamped = thrust != thrust_n or c0 != r0 or c1 != r1 or c2 != r2
-    return np.array([c0, c1, c2]), thrust, clamped
+    return c0, c1, c2, thrust, clamped
 
 
 def safe_arm_goal(
@@ -107,6 +120,15 @@ def safe_arm_goal(
     """
     # Unrolled over the three joints (a size other than 3 raises ValueError).
     g0, g1, g2 = float_list(goal_rad)
+    c0, c1, c2, intervened = safe_arm_goal_floats(g0, g1, g2, last_goal_rad, params)
+    return np.array([c0, c1, c2]), intervened
+
+
+def safe_arm_goal_floats(
+    g0: float, g1: float, g2: float, last_goal_rad: FloatArray, params: SafetyParams
+) -> tuple[float, float, float, bool]:
+    """:func:`safe_arm_goal` on the three goals as floats (rad; ``last_goal_rad`` (3,) as there), returning
+    ``(goal_1, goal_2, goal_gripper, intervened)``. Hot-loop form."""
     finite = math.isfinite(g0) and math.isfinite(g1) and math.isfinite(g2)
     if not finite:
         l0, l1, l2 = float_list(last_goal_rad)
@@ -118,7 +140,7 @@ def safe_arm_goal(
     (lo0, lo1, lo2), (hi0, hi1, hi2) = params._arm_lo, params._arm_hi
     c0, c1, c2 = _clip(g0, lo0, hi0), _clip(g1, lo1, hi1), _clip(g2, lo2, hi2)
     # (When every entry is finite, g is the goal itself.)
-    return np.array([c0, c1, c2]), not finite or c0 != g0 or c1 != g1 or c2 != g2
+    return c0, c1, c2, not finite or c0 != g0 or c1 != g1 or c2 != g2
 
 
 def safe_haptic_goal(
@@ -136,10 +158,26 @@ def safe_haptic_goal(
     ``last +- haptic_goal_rate_max_rad_s * dt_s``, then to the joint limits (which win). Returns
     (goal (4,), gripper goal, intervened). Safe in the hot loop.
     """
-    step = params.haptic_goal_rate_max_rad_s * dt_s
     # Unrolled over the four joints (a size other than 4 raises ValueError).
-    g0, g1, g2, g3 = float_list(goal_rad)
-    l0, l1, l2, l3 = float_list(last_goal_rad)
+    x0, x1, x2, x3, gg, changed = safe_haptic_goal_floats(
+        float_list(goal_rad), gripper_goal_rad, float_list(last_goal_rad), last_gripper_goal_rad, params, dt_s
+    )
+    return np.array([x0, x1, x2, x3]), gg, changed
+
+
+def safe_haptic_goal_floats(
+    goal_rad: Sequence[float],
+    gripper_goal_rad: float,
+    last_goal_rad: Sequence[float],
+    last_gripper_goal_rad: float,
+    params: SafetyParams,
+    dt_s: float,
+) -> tuple[float, float, float, float, float, bool]:
+    """:func:`safe_haptic_goal` on 4-lists of floats (rad), returning ``(goal_1..goal_4, gripper_goal,
+    intervened)``. Hot-loop form."""
+    step = params.haptic_goal_rate_max_rad_s * dt_s
+    g0, g1, g2, g3 = goal_rad
+    l0, l1, l2, l3 = last_goal_rad
     finite = math.isfinite(g0) and math.isfinite(g1) and math.isfinite(g2) and math.isfinite(g3)
     if finite:
         x0, x1, x2, x3 = g0, g1, g2, g3
@@ -159,4 +197,4 @@ def safe_haptic_goal(
     gg = _clip(gg, last_gripper_goal_rad - step, last_gripper_goal_rad + step)
     gg = _clip(gg, params.haptic_gripper_min_rad, params.haptic_gripper_max_rad)
     changed = changed or gg != gripper_goal_rad
-    return np.array([x0, x1, x2, x3]), gg, changed
+    return x0, x1, x2, x3, gg, changed

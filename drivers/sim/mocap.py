@@ -17,9 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.sim.params import MocapParams
-from teleopd.types import FloatArray
+from teleopd.types import FloatArray, fast_frozen_init
 
 
+@fast_frozen_init
 @dataclass(frozen=True, eq=False)
 class MocapSample:
     """One mocap frame: capture and arrival times [s, world clock], position [m, W], attitude (w, x, y, z).

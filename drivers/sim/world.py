@@ -36,7 +36,7 @@ from drivers.sim.operator import Operator
 from drivers.sim.params import SimParams
 from drivers.sim.plug import Plug
 from drivers.sim.uam import UamArm, UamPlant
-from teleopd.types import FloatArray
+from teleopd.types import FloatArray, fast_frozen_init
 
 __all__ = ["MocapSample", "Truth", "TruthSample", "World"]
 
@@ -92,6 +92,7 @@ class Truth:
     on_ground: bool
 
 
+@fast_frozen_init
 @dataclass(frozen=True, eq=False)
 class TruthSample:
     """The few ground-truth values recorded at the control rate (fields as in :class:`Truth`).

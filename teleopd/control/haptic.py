@@ -31,12 +31,13 @@ general path. Both compute the same law and differ only by rounding.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from teleopd.errors import ConfigError
-from teleopd.types import FloatArray, float_list
+from teleopd.types import FloatArray, fast_frozen_init, float_list
 
 _N_JOINTS = 4
 """theta_H has four joints (the haptic arm of the paper)."""
@@ -190,6 +191,7 @@ class AdmittanceParams:
         object.__setattr__(self, "_joint_stiffness", tuple(k_ii.tolist()))
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class AdmittanceState:
     """State of the admittance integrator: the desired joint angles sent to the servos and their rate.
@@ -273,14 +275,51 @@ def _admittance_step_diagonal(
     Every input and state element enters a product or a sum on the way to theta_d (the Jacobian's through
     ``J^T f``, where 0 * inf is NaN), so one finite sum of the new angles checks them all.
     """
+    out = admittance_step_diagonal_floats(
+        float_list(state.theta_d_rad),
+        float_list(state.theta_d_dot_rad_s),
+        float_list(theta_rad),
+        float_list(theta0_rad),
+        float_list(tau_ext_hat_nm),
+        float_list(tip_jacobian),
+        float_list(f_feedback_n),
+        params,
+        dt_s,
+    )
+    if out is None:
+        held, zero = _hold(state.theta_d_rad, theta_rad)
+        return AdmittanceState(held, zero)
+    d0, d1, d2, d3, w0, w1, w2, w3 = out
+    return AdmittanceState(np.array([d0, d1, d2, d3]), np.array([w0, w1, w2, w3]))
+
+
+def admittance_step_diagonal_floats(
+    theta_d_rad: Sequence[float],
+    theta_d_dot_rad_s: Sequence[float],
+    theta_rad: Sequence[float],
+    theta0_rad: Sequence[float],
+    tau_ext_hat_nm: Sequence[float],
+    tip_jacobian: Sequence[Sequence[float]],
+    f_feedback_n: Sequence[float],
+    params: AdmittanceParams,
+    dt_s: float,
+) -> tuple[float, float, float, float, float, float, float, float] | None:
+    """Eq. (12) with (14) for diagonal gains, in plain floats: the arithmetic of :func:`admittance_step`'s
+    per-joint path (``params._diagonal`` must be True; dt_s >= 0 and finite, checked by the caller).
+
+    Inputs: the state (theta_d rad, its rate rad/s) and theta, theta0 (rad), tau_hat (N m) as 4-lists,
+    the Jacobian rows (3x4, m/rad) and the force feedback (3, N), as :func:`admittance_step` takes them.
+    Output: ``(theta_d (4), theta_d_dot (4))``, or None when an input or the state is not finite (the
+    caller holds, see ``_hold``). Pure; for the hot loop.
+    """
     # Unrolled over the four joints: a Python loop or comprehension costs more than the arithmetic.
-    fx, fy, fz = float_list(f_feedback_n)
-    (ja0, ja1, ja2, ja3), (jb0, jb1, jb2, jb3), (jc0, jc1, jc2, jc3) = float_list(tip_jacobian)
-    t0, t1, t2, t3 = float_list(theta_rad)
-    s0, s1, s2, s3 = float_list(theta0_rad)
-    q0, q1, q2, q3 = float_list(tau_ext_hat_nm)
-    d0, d1, d2, d3 = float_list(state.theta_d_rad)
-    w0, w1, w2, w3 = float_list(state.theta_d_dot_rad_s)
+    fx, fy, fz = f_feedback_n
+    (ja0, ja1, ja2, ja3), (jb0, jb1, jb2, jb3), (jc0, jc1, jc2, jc3) = tip_jacobian
+    t0, t1, t2, t3 = theta_rad
+    s0, s1, s2, s3 = theta0_rad
+    q0, q1, q2, q3 = tau_ext_hat_nm
+    d0, d1, d2, d3 = theta_d_rad
+    w0, w1, w2, w3 = theta_d_dot_rad_s
     k0, k1, k2, k3 = params._joint_stiffness
     r0, r1, r2, r3 = params._joint_rate_1_s
     b0, b1, b2, b3 = params._joint_damping
@@ -298,9 +337,8 @@ def _admittance_step_diagonal(
     w3 = math.exp(-x3) * w3 - math.expm1(-x3) / b3 * u3
     d0, d1, d2, d3 = d0 + dt_s * w0, d1 + dt_s * w1, d2 + dt_s * w2, d3 + dt_s * w3
     if not math.isfinite(d0 + d1 + d2 + d3):
-        held, zero = _hold(state.theta_d_rad, theta_rad)
-        return AdmittanceState(held, zero)
-    return AdmittanceState(np.array([d0, d1, d2, d3]), np.array([w0, w1, w2, w3]))
+        return None
+    return d0, d1, d2, d3, w0, w1, w2, w3
 
 
 # ------------------------------------------------------------------------------------------ gripper (15)
@@ -328,6 +366,7 @@ class GripperParams:
             raise ConfigError(problems)
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class GripperState:
     """Desired gripper angle ``theta_g,d`` (rad) and its rate (rad/s)."""
@@ -352,15 +391,32 @@ def gripper_step(
     Non-finite input or state, or dt_s < 0: hold the desired angle, zero rate. No range clamp here (the
     safety filter clamps the goal to the gripper limits). Hot-loop safe (plain floats).
     """
-    theta_d = state.theta_g_d_rad
-    v = state.theta_g_d_dot_rad_s
+    theta, rate = gripper_step_floats(
+        state.theta_g_d_rad, state.theta_g_d_dot_rad_s, theta_g_rad, theta_g0_rad, tau_g_nm, params, dt_s
+    )
+    return GripperState(theta, rate)
+
+
+def gripper_step_floats(
+    theta_g_d_rad: float,
+    theta_g_d_dot_rad_s: float,
+    theta_g_rad: float,
+    theta_g0_rad: float,
+    tau_g_nm: float,
+    params: GripperParams,
+    dt_s: float,
+) -> tuple[float, float]:
+    """Eq. (15) as :func:`gripper_step`, on the state's two floats: returns the new ``(theta_g,d rad,
+    its rate rad/s)`` (the hold on a non-finite input included). Hot-loop form."""
+    theta_d = theta_g_d_rad
+    v = theta_g_d_dot_rad_s
     if not (0.0 <= dt_s < math.inf and math.isfinite(theta_d + v + theta_g_rad + theta_g0_rad + tau_g_nm)):
         held = theta_d if math.isfinite(theta_d) else theta_g_rad
-        return GripperState(held, 0.0)
+        return held, 0.0
     accel = -params.k_fb_g * (theta_g_rad - theta_g0_rad) + params.k_tau * tau_g_nm
     x = params.k_d_g * dt_s
     v_new = math.exp(-x) * v - math.expm1(-x) / params.k_d_g * accel
-    return GripperState(theta_d + dt_s * v_new, v_new)
+    return theta_d + dt_s * v_new, v_new
 
 
 # -------------------------------------------------------------------------------- haptic recovery (18)
@@ -408,16 +464,13 @@ def haptic_recovery_step(
         held, zero = _hold(theta_d, theta_rad)
         return AdmittanceState(held, zero)
     if params._diagonal:
-        # Per joint in plain floats, unrolled over the four joints.
-        k0, k1, k2, k3 = params._joint_gain_1_s
-        t0, t1, t2, t3 = float_list(theta_rad)
-        s0, s1, s2, s3 = float_list(theta0_rad)
-        v0, v1, v2, v3 = -(k0 * (t0 - s0)), -(k1 * (t1 - s1)), -(k2 * (t2 - s2)), -(k3 * (t3 - s3))
-        d0, d1, d2, d3 = float_list(theta_d)
-        d0, d1, d2, d3 = d0 + dt_s * v0, d1 + dt_s * v1, d2 + dt_s * v2, d3 + dt_s * v3
-        if not math.isfinite(d0 + d1 + d2 + d3):
+        out = haptic_recovery_step_diagonal_floats(
+            float_list(theta_d), float_list(theta_rad), float_list(theta0_rad), params, dt_s
+        )
+        if out is None:
             held, zero = _hold(theta_d, theta_rad)
             return AdmittanceState(held, zero)
+        d0, d1, d2, d3, v0, v1, v2, v3 = out
         return AdmittanceState(np.array([d0, d1, d2, d3]), np.array([v0, v1, v2, v3]))
     v_new: FloatArray = -params.k_recovery.dot(theta_rad - theta0_rad)
     theta_new = theta_d + dt_s * v_new
@@ -425,3 +478,27 @@ def haptic_recovery_step(
         held, zero = _hold(theta_d, theta_rad)
         return AdmittanceState(held, zero)
     return AdmittanceState(theta_new, v_new)
+
+
+def haptic_recovery_step_diagonal_floats(
+    theta_d_rad: Sequence[float],
+    theta_rad: Sequence[float],
+    theta0_rad: Sequence[float],
+    params: HapticRecoveryParams,
+    dt_s: float,
+) -> tuple[float, float, float, float, float, float, float, float] | None:
+    """Eq. (18) for a diagonal K_recovery, in plain floats: the arithmetic of
+    :func:`haptic_recovery_step`'s per-joint path (``params._diagonal`` must be True; dt_s >= 0 and
+    finite, checked by the caller). Inputs are 4-lists (rad). Output: ``(theta_d (4) rad, theta_d_dot
+    (4) rad/s)``, or None when not finite (the caller holds). Pure; for the hot loop.
+    """
+    # Per joint in plain floats, unrolled over the four joints.
+    k0, k1, k2, k3 = params._joint_gain_1_s
+    t0, t1, t2, t3 = theta_rad
+    s0, s1, s2, s3 = theta0_rad
+    v0, v1, v2, v3 = -(k0 * (t0 - s0)), -(k1 * (t1 - s1)), -(k2 * (t2 - s2)), -(k3 * (t3 - s3))
+    d0, d1, d2, d3 = theta_d_rad
+    d0, d1, d2, d3 = d0 + dt_s * v0, d1 + dt_s * v1, d2 + dt_s * v2, d3 + dt_s * v3
+    if not math.isfinite(d0 + d1 + d2 + d3):
+        return None
+    return d0, d1, d2, d3, v0, v1, v2, v3

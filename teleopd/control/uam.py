@@ -12,12 +12,13 @@ raise :class:`teleopd.errors.ConfigError` naming the field.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from teleopd.errors import ConfigError
-from teleopd.types import FloatArray, float_list
+from teleopd.types import FloatArray, fast_frozen_init, float_list
 
 __all__ = [
     "ArmMapParams",
@@ -27,14 +28,21 @@ __all__ = [
     "ThrustAttitude",
     "ThrustParams",
     "applied_thrust_vector",
+    "applied_thrust_vector_floats",
     "arm_joint_targets",
+    "arm_joint_targets_floats",
     "attitude_rate_command",
+    "attitude_rate_command_floats",
     "body_to_world_velocity",
+    "body_to_world_velocity_floats",
     "euler_kinematics_matrix",
     "extract_thrust_attitude",
+    "extract_thrust_attitude_floats",
     "position_control",
+    "position_control_floats",
     "psi_matrix",
     "teleop_velocity_body",
+    "teleop_velocity_body_floats",
     "wrap_angle_rad",
 ]
 
@@ -172,15 +180,18 @@ def teleop_velocity_body(p_h_m: FloatArray, params: TeleopParams) -> FloatArray:
     bounded by ``v_max_m_s``. A non-finite input (NaN/inf, e.g. a stale haptic read) gives zeros, i.e.
     "hold position". Safe in the hot loop.
     """
+    return np.array(teleop_velocity_body_floats(float_list(p_h_m), params))
+
+
+def teleop_velocity_body_floats(p_h_m: Sequence[float], params: TeleopParams) -> tuple[float, float, float]:
+    """Eq. (5) as :func:`teleop_velocity_body`, on the displacement as a 3-list of floats (m), returning
+    the body velocity as three floats (m/s); zeros on a non-finite input. Hot-loop form."""
     i0, i1, i2 = params._index
-    h = float_list(p_h_m)
-    h0, h1, h2 = float(h[i0]), float(h[i1]), float(h[i2])
+    h0, h1, h2 = float(p_h_m[i0]), float(p_h_m[i1]), float(p_h_m[i2])
     if not (math.isfinite(h0) and math.isfinite(h1) and math.isfinite(h2)):
-        return np.zeros(3)
+        return 0.0, 0.0, 0.0
     (v0, v1, v2), (p0, p1, p2), (s0, s1, s2) = params._v_max, params._p_max, params._sign
-    return np.array(
-        [v0 * math.tanh(s0 * h0 / p0), v1 * math.tanh(s1 * h1 / p1), v2 * math.tanh(s2 * h2 / p2)]
-    )
+    return v0 * math.tanh(s0 * h0 / p0), v1 * math.tanh(s1 * h1 / p1), v2 * math.tanh(s2 * h2 / p2)
 
 
 def body_to_world_velocity(v_body_m_s: FloatArray, yaw_rad: float) -> FloatArray:
@@ -190,10 +201,18 @@ def body_to_world_velocity(v_body_m_s: FloatArray, yaw_rad: float) -> FloatArray
     Output: (3,) m/s in W. Any non-finite input gives zeros ("hold position"). Safe in the hot loop.
     """
     vx, vy, vz = float_list(v_body_m_s)
+    return np.array(body_to_world_velocity_floats(vx, vy, vz, yaw_rad))
+
+
+def body_to_world_velocity_floats(
+    vx: float, vy: float, vz: float, yaw_rad: float
+) -> tuple[float, float, float]:
+    """:func:`body_to_world_velocity` on three floats (m/s, yaw frame), returning three floats (m/s, W);
+    zeros on any non-finite input. Hot-loop form."""
     if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz) and math.isfinite(yaw_rad)):
-        return np.zeros(3)
+        return 0.0, 0.0, 0.0
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([c * vx - s * vy, s * vx + c * vy, vz])
+    return c * vx - s * vy, s * vx + c * vy, vz
 
 
 # --------------------------------------------------------------------------------------------------
@@ -269,6 +288,15 @@ def arm_joint_targets(euler_rad: FloatArray, haptic_gripper_rad: float, params: 
     (keep holding: dropping a grasped object is the worse failure). Safe in the hot loop.
     """
     roll, pitch, _ = float_list(euler_rad)
+    return np.array(arm_joint_targets_floats(roll, pitch, haptic_gripper_rad, params))
+
+
+def arm_joint_targets_floats(
+    roll_rad: float, pitch_rad: float, haptic_gripper_rad: float, params: ArmMapParams
+) -> tuple[float, float, float]:
+    """Eq. (6) as :func:`arm_joint_targets`, on the measured roll and pitch and the haptic gripper angle
+    (rad), returning the three clamped joint targets (rad). Hot-loop form."""
+    roll, pitch = roll_rad, pitch_rad
     j0 = -roll if math.isfinite(roll) else 0.0
     j1 = -pitch if math.isfinite(pitch) else 0.0
     if math.isfinite(haptic_gripper_rad):
@@ -278,7 +306,7 @@ def arm_joint_targets(euler_rad: FloatArray, haptic_gripper_rad: float, params: 
     else:
         j2 = params.uam_gripper_closed_rad
     (lo0, lo1, lo2), (hi0, hi1, hi2) = params._lo, params._hi
-    return np.array([_clamp(j0, lo0, hi0), _clamp(j1, lo1, hi1), _clamp(j2, lo2, hi2)])
+    return _clamp(j0, lo0, hi0), _clamp(j1, lo1, hi1), _clamp(j2, lo2, hi2)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -334,28 +362,43 @@ def position_control(
     N, in W. Non-finite inputs propagate to the output; :func:`extract_thrust_attitude` turns a
     non-finite u_c,d into a flagged safe command. Safe in the hot loop.
     """
-    px, py, pz = float_list(p_m)
-    vx, vy, vz = float_list(v_m_s)
-    pdx, pdy, pdz = float_list(p_d_m)
-    vdx, vdy, vdz = float_list(v_d_m_s)
-    fx, fy, fz = float_list(f_hat_world_n)
+    return np.array(
+        position_control_floats(
+            float_list(p_m),
+            float_list(v_m_s),
+            float_list(p_d_m),
+            float_list(v_d_m_s),
+            float_list(f_hat_world_n),
+            params,
+        )
+    )
+
+
+def position_control_floats(
+    p_m: Sequence[float],
+    v_m_s: Sequence[float],
+    p_d_m: Sequence[float],
+    v_d_m_s: Sequence[float],
+    f_hat_world_n: Sequence[float],
+    params: PositionControlParams,
+) -> tuple[float, float, float]:
+    """Eq. (8) as :func:`position_control`, on 3-lists of floats (same units, W), returning u_c,d as three
+    floats (N, W). Hot-loop form."""
+    px, py, pz = p_m
+    vx, vy, vz = v_m_s
+    pdx, pdy, pdz = p_d_m
+    vdx, vdy, vdz = v_d_m_s
+    fx, fy, fz = f_hat_world_n
     ep0, ep1, ep2 = px - pdx, py - pdy, pz - pdz
     ev0, ev1, ev2 = vx - vdx, vy - vdy, vz - vdz
     (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = params._k_p_rows
     (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = params._k_d_rows
     m = params.mass_kg
-    return np.array(
-        [
-            m * (-(d00 * ev0 + d01 * ev1 + d02 * ev2) - (p00 * ep0 + p01 * ep1 + p02 * ep2)) - fx,
-            m * (-(d10 * ev0 + d11 * ev1 + d12 * ev2) - (p10 * ep0 + p11 * ep1 + p12 * ep2)) - fy,
-            m
-            * (
-                params.gravity_m_s2
-                - (d20 * ev0 + d21 * ev1 + d22 * ev2)
-                - (p20 * ep0 + p21 * ep1 + p22 * ep2)
-            )
-            - fz,
-        ]
+    return (
+        m * (-(d00 * ev0 + d01 * ev1 + d02 * ev2) - (p00 * ep0 + p01 * ep1 + p02 * ep2)) - fx,
+        m * (-(d10 * ev0 + d11 * ev1 + d12 * ev2) - (p10 * ep0 + p11 * ep1 + p12 * ep2)) - fy,
+        m * (params.gravity_m_s2 - (d20 * ev0 + d21 * ev1 + d22 * ev2) - (p20 * ep0 + p21 * ep1 + p22 * ep2))
+        - fz,
     )
 
 
@@ -404,6 +447,7 @@ class ThrustParams:
             raise ConfigError(problems)
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class ThrustAttitude:
     """Output of (9): total thrust, N, and desired roll and pitch, rad.
@@ -440,6 +484,15 @@ def extract_thrust_attitude(
     """
     u0, u1, u2 = float_list(u_c_d_n)
     roll, pitch, yaw = float_list(euler_rad)
+    return ThrustAttitude(*extract_thrust_attitude_floats(u0, u1, u2, roll, pitch, yaw, params))
+
+
+def extract_thrust_attitude_floats(
+    u0: float, u1: float, u2: float, roll: float, pitch: float, yaw: float, params: ThrustParams
+) -> tuple[float, float, float, bool, bool]:
+    """Eq. (9) as :func:`extract_thrust_attitude`, on u_c,d (N, W) and the measured roll, pitch, yaw
+    (rad) as floats, returning the fields of :class:`ThrustAttitude` in order
+    ``(thrust_n, roll_d_rad, pitch_d_rad, saturated, valid)``. Hot-loop form."""
     tilt = params.tilt_max_rad
     if not (
         math.isfinite(u0)
@@ -449,13 +502,13 @@ def extract_thrust_attitude(
         and math.isfinite(pitch)
         and math.isfinite(yaw)
     ):
-        return ThrustAttitude(params.thrust_min_n, 0.0, 0.0, saturated=True, valid=False)
+        return params.thrust_min_n, 0.0, 0.0, True, False
     c, s = math.cos(yaw), math.sin(yaw)
     w1 = c * u0 + s * u1
     w2 = s * u0 - c * u1
     w3 = u2
     if not (math.isfinite(w1) and math.isfinite(w2)):
-        return ThrustAttitude(params.thrust_min_n, 0.0, 0.0, saturated=True, valid=False)
+        return params.thrust_min_n, 0.0, 0.0, True, False
 
     roll_m = _clamp(roll, -tilt, tilt)
     pitch_m = _clamp(pitch, -tilt, tilt)
@@ -478,7 +531,7 @@ def extract_thrust_attitude(
 
     saturated = saturated or a_roll_c != a_roll or roll_d_c != roll_d
     saturated = saturated or a_pitch_c != a_pitch or pitch_d_c != pitch_d
-    return ThrustAttitude(thrust_c, roll_d_c, pitch_d_c, saturated, True)
+    return thrust_c, roll_d_c, pitch_d_c, saturated, True
 
 
 def applied_thrust_vector(thrust_n: float, euler_rad: FloatArray) -> FloatArray:
@@ -490,11 +543,19 @@ def applied_thrust_vector(thrust_n: float, euler_rad: FloatArray) -> FloatArray:
     propagate (the observer rejects them). Safe in the hot loop.
     """
     roll, pitch, yaw = float_list(euler_rad)
+    return np.array(applied_thrust_vector_floats(thrust_n, roll, pitch, yaw))
+
+
+def applied_thrust_vector_floats(
+    thrust_n: float, roll: float, pitch: float, yaw: float
+) -> tuple[float, float, float]:
+    """:func:`applied_thrust_vector` on floats (N; measured roll, pitch, yaw in rad), returning u_c as
+    three floats (N, W). Hot-loop form."""
     cr, sr = math.cos(roll), math.sin(roll)
     cp, sp = math.cos(pitch), math.sin(pitch)
     c, s = math.cos(yaw), math.sin(yaw)
     b0, b1 = cr * sp, sr
-    return np.array([thrust_n * (c * b0 + s * b1), thrust_n * (s * b0 - c * b1), thrust_n * cr * cp])
+    return thrust_n * (c * b0 + s * b1), thrust_n * (s * b0 - c * b1), thrust_n * cr * cp
 
 
 # --------------------------------------------------------------------------------------------------
@@ -543,20 +604,26 @@ def attitude_rate_command(
     """
     d0, d1, d2 = float_list(euler_d_rad)
     m0, m1, m2 = float_list(euler_rad)
+    return np.array(attitude_rate_command_floats(d0, d1, d2, m0, m1, m2, params))
+
+
+def attitude_rate_command_floats(
+    d0: float, d1: float, d2: float, m0: float, m1: float, m2: float, params: AttitudeParams
+) -> tuple[float, float, float]:
+    """Eq. (11) as :func:`attitude_rate_command`, on the desired (d) and measured (m) roll, pitch, yaw as
+    floats (rad), returning the three clamped body rates (rad/s). Hot-loop form."""
     e0, e1, e2 = d0 - m0, d1 - m1, d2 - m2
     if not (math.isfinite(e0) and math.isfinite(e1) and math.isfinite(e2)):
-        return np.zeros(3)
+        return 0.0, 0.0, 0.0
     e2 = wrap_angle_rad(e2)
     (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = params._k_r_rows
     r0, r1, r2 = params._rate_max
     if params._diagonal:
-        return np.array([_clamp(k00 * e0, -r0, r0), _clamp(k11 * e1, -r1, r1), _clamp(k22 * e2, -r2, r2)])
-    return np.array(
-        [
-            _clamp(k00 * e0 + k01 * e1 + k02 * e2, -r0, r0),
-            _clamp(k10 * e0 + k11 * e1 + k12 * e2, -r1, r1),
-            _clamp(k20 * e0 + k21 * e1 + k22 * e2, -r2, r2),
-        ]
+        return _clamp(k00 * e0, -r0, r0), _clamp(k11 * e1, -r1, r1), _clamp(k22 * e2, -r2, r2)
+    return (
+        _clamp(k00 * e0 + k01 * e1 + k02 * e2, -r0, r0),
+        _clamp(k10 * e0 + k11 * e1 + k12 * e2, -r1, r1),
+        _clamp(k20 * e0 + k21 * e1 + k22 * e2, -r2, r2),
     )
 
 

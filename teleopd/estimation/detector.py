@@ -43,7 +43,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.linalg import solve_discrete_are
 
 from teleopd.errors import ConfigError
-from teleopd.types import FloatArray, float_list
+from teleopd.types import FloatArray, fast_frozen_init, float_list
 
 __all__ = ["DetectorOutput", "DetectorParams", "ExtractionDetector"]
 
@@ -73,6 +73,7 @@ class DetectorParams:
             raise ConfigError(problems)
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class DetectorOutput:
     """One detector output, all in W.
@@ -186,6 +187,12 @@ class ExtractionDetector:
         estimate is returned with ``valid=False``.
         Safe in the hot loop: about 5 us on the steady path, 60 us on the full path (2-core dev VM).
         """
+        fx, fy, fz = float_list(f_det_n)
+        return self.update_floats(fx, fy, fz, dt_s)
+
+    def update_floats(self, fx: float, fy: float, fz: float, dt_s: float) -> DetectorOutput:
+        """:meth:`update` with the force given as three floats (N, W): the same step, one conversion
+        fewer (the control core's form). Safe in the hot loop."""
         kf = self._kf
         if not (math.isfinite(dt_s) and dt_s > 0.0):
             self._sync_x()
@@ -197,7 +204,6 @@ class ExtractionDetector:
                 kf.F, kf.Q = _transition(dt_s, self._params.rate_process_noise_n2_s3)
                 self._steady = False
             self._dt_s = dt_s
-        fx, fy, fz = float_list(f_det_n)
         valid = math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)
         if self._steady and valid:
             return self._steady_step(fx, fy, fz)

@@ -29,12 +29,13 @@ then forms f^ from the new state and the current velocity, so the estimate has n
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from teleopd.errors import ConfigError
-from teleopd.types import FloatArray, float_list
+from teleopd.types import FloatArray, fast_frozen_init, float_list
 
 __all__ = [
     "ForceObserverParams",
@@ -42,6 +43,7 @@ __all__ = [
     "force_observer_estimate",
     "force_observer_init",
     "force_observer_step",
+    "force_observer_step_floats",
 ]
 
 
@@ -137,6 +139,7 @@ class ForceObserverParams:
         object.__setattr__(self, "_gain_out_rows", _rows(gain_out))
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class ForceObserverState:
     """State of the observer (10), in W.
@@ -205,22 +208,66 @@ def force_observer_step(
     ``new_state.skipped_s > 0`` also says so. The next valid step integrates over ``skipped_s + dt_s``,
     holding its ``u_c_n`` over the gap and interpolating the velocity linearly across it.
 
-    Safe in the hot loop: about 10 us with diagonal gains, 22 us with full ones (2-core dev VM).
+    Safe in the hot loop: about 10 us with diagonal gains, 22 us with full ones (2-core dev VM). The
+    arithmetic is :func:`force_observer_step_floats` (the control core calls that form directly).
     """
     vx, vy, vz = float_list(v_m_s)
     ux, uy, uz = float_list(u_c_n)
-    # One sum: NaN or inf anywhere makes it non-finite (so does an overflow of absurdly large values,
-    # which are rejected with them: integrating them would poison the state).
-    if not (math.isfinite(vx + vy + vz + ux + uy + uz) and math.isfinite(dt_s) and dt_s > 0.0):
+    out = force_observer_step_floats(
+        state.zeta_m_s.tolist(),
+        state.chi_m_s2.tolist(),
+        state.v_prev_m_s.tolist(),
+        state.skipped_s,
+        vx,
+        vy,
+        vz,
+        ux,
+        uy,
+        uz,
+        params,
+        dt_s,
+    )
+    if out is None:
         skipped = state.skipped_s + dt_s if (math.isfinite(dt_s) and dt_s > 0.0) else state.skipped_s
         held = ForceObserverState(state.zeta_m_s, state.chi_m_s2, state.v_prev_m_s, skipped)
         return held, force_observer_estimate(state, params)
+    z0, z1, z2, c0, c1, c2, f0, f1, f2 = out
+    new_state = ForceObserverState(np.array([z0, z1, z2]), np.array([c0, c1, c2]), np.array([vx, vy, vz]))
+    return new_state, np.array([f0, f1, f2])
 
-    h = state.skipped_s + dt_s
+
+def force_observer_step_floats(
+    zeta_m_s: Sequence[float],
+    chi_m_s2: Sequence[float],
+    v_prev_m_s: Sequence[float],
+    skipped_s: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    ux: float,
+    uy: float,
+    uz: float,
+    params: ForceObserverParams,
+    dt_s: float,
+) -> tuple[float, float, float, float, float, float, float, float, float] | None:
+    """Eq. (10), one exact step, in plain floats: the arithmetic of :func:`force_observer_step`.
+
+    Inputs: the state's ``zeta`` (m/s), ``chi`` (m/s^2) and ``v_prev`` (m/s) as 3-lists and its
+    ``skipped_s``; this sample's velocity ``v`` (m/s) and applied thrust ``u_c`` (N), W; the step dt_s.
+    Output: ``(zeta_x, zeta_y, zeta_z, chi_x, chi_y, chi_z, f_x, f_y, f_z)``, the new state (whose
+    ``v_prev`` is this ``v`` and ``skipped_s`` zero) and the estimate f^ (N, W); or None when an input
+    is not finite or dt_s is not finite and > 0 (the caller then holds the state, as
+    :func:`force_observer_step` documents). Pure; for the hot loop (no allocation but the result).
+    """
+    # One sum: NaN or inf anywhere makes it non-finite (so does an overflow of absurdly large values,
+    # which are rejected with them: integrating them would poison the state).
+    if not (math.isfinite(vx + vy + vz + ux + uy + uz) and math.isfinite(dt_s) and dt_s > 0.0):
+        return None
+    h = skipped_s + dt_s
     m = params.mass_kg
-    z0, z1, z2 = state.zeta_m_s.tolist()
-    c0, c1, c2 = state.chi_m_s2.tolist()
-    w0, w1, w2 = state.v_prev_m_s.tolist()
+    z0, z1, z2 = zeta_m_s
+    c0, c1, c2 = chi_m_s2
+    w0, w1, w2 = v_prev_m_s
     um0, um1, um2 = ux / m, uy / m, uz / m
     e0, e1, e2 = c0 - um0, c1 - um1, c2 - um2  # chi - u_c / m^
     rz0, rz1, rz2 = params._rate_zeta_t
@@ -256,8 +303,7 @@ def force_observer_step(
         e0, e1, e2 = _mv(bc, chi_e)
         f0, f1, f2 = _mv(params._gain_out_rows, [z0 - vx, z1 - vy, z2 - vz])
     c0, c1, c2 = um0 + e0, um1 + e1, um2 + e2
-    new_state = ForceObserverState(np.array([z0, z1, z2]), np.array([c0, c1, c2]), np.array([vx, vy, vz]))
-    return new_state, np.array([-f0 - m * c0, -f1 - m * c1, -f2 - m * c2 + m * params.gravity_m_s2])
+    return z0, z1, z2, c0, c1, c2, -f0 - m * c0, -f1 - m * c1, -f2 - m * c2 + m * params.gravity_m_s2
 
 
 def _mv(rows: tuple[tuple[float, float, float], ...], x: list[float]) -> list[float]:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teleopd.types import FloatArray
+from teleopd.types import FloatArray, fast_frozen_init, float_list
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,7 @@ class MocapFilterParams:
     acceleration_psd_m2_s3: float
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class MocapFilterState:
     """Estimate at ``stamp_s`` (capture time of the last sample); ``None`` stamp before the first."""
@@ -46,19 +47,23 @@ def mocap_filter_update(
     """Apply one position sample captured at ``stamp_s``.
 
     A non-finite sample, or one not newer than the last, leaves the state unchanged (counted by
-    the caller). Safe in the hot loop (scalar covariance algebra, three small array ops).
+    the caller). Safe in the hot loop (scalar covariance algebra; the three axes in plain floats, the
+    same IEEE operations as the element-wise numpy form).
     """
-    if not np.all(np.isfinite(position_m)) or not math.isfinite(stamp_s):
+    z0, z1, z2 = float_list(position_m)
+    if not (math.isfinite(z0) and math.isfinite(z1) and math.isfinite(z2) and math.isfinite(stamp_s)):
         return state
     r = params.position_noise_m**2
     if state.stamp_s is None:
-        return MocapFilterState(stamp_s, np.array(position_m, dtype=np.float64), np.zeros(3), r, 0.0, 1.0)
+        return MocapFilterState(stamp_s, np.array([z0, z1, z2]), np.zeros(3), r, 0.0, 1.0)
     dt = stamp_s - state.stamp_s
     if dt <= 0.0:
         return state
     q = params.acceleration_psd_m2_s3
     # Predict: x = F x, P = F P F^T + Q with F = [[1, dt], [0, 1]].
-    p_pred = state.p_m + dt * state.v_m_s
+    p0, p1, p2 = state.p_m.tolist()
+    v0, v1, v2 = state.v_m_s.tolist()
+    x0, x1, x2 = p0 + dt * v0, p1 + dt * v1, p2 + dt * v2
     a00 = state.p00 + 2 * dt * state.p01 + dt * dt * state.p11 + q * dt**3 / 3.0
     a01 = state.p01 + dt * state.p11 + q * dt**2 / 2.0
     a11 = state.p11 + q * dt
@@ -66,20 +71,27 @@ def mocap_filter_update(
     s = a00 + r
     k0 = a00 / s
     k1 = a01 / s
-    innov = position_m - p_pred
+    i0, i1, i2 = z0 - x0, z1 - x1, z2 - x2  # the innovation
     return MocapFilterState(
-        stamp_s=stamp_s,
-        p_m=p_pred + k0 * innov,
-        v_m_s=state.v_m_s + k1 * innov,
-        p00=(1 - k0) * a00,
-        p01=(1 - k0) * a01,
-        p11=a11 - k1 * a01,
+        stamp_s,
+        np.array([x0 + k0 * i0, x1 + k0 * i1, x2 + k0 * i2]),
+        np.array([v0 + k1 * i0, v1 + k1 * i1, v2 + k1 * i2]),
+        (1 - k0) * a00,
+        (1 - k0) * a01,
+        a11 - k1 * a01,
     )
 
 
 def mocap_filter_predict(state: MocapFilterState, t_s: float) -> tuple[FloatArray, FloatArray]:
-    """(p_m, v_m_s) extrapolated to ``t_s`` at constant velocity; zeros before the first sample."""
+    """(p_m, v_m_s) extrapolated to ``t_s`` at constant velocity; zeros before the first sample.
+
+    New arrays (the state's are not shared). Safe in the hot loop (plain floats).
+    """
     if state.stamp_s is None:
         return np.zeros(3), np.zeros(3)
-    dt = max(0.0, t_s - state.stamp_s)
-    return state.p_m + dt * state.v_m_s, state.v_m_s.copy()
+    dt = t_s - state.stamp_s
+    dt = dt if dt > 0.0 else 0.0  # max(0.0, dt) without the builtin (a NaN gives 0.0 in both)
+    p0, p1, p2 = state.p_m.tolist()
+    v = state.v_m_s
+    v0, v1, v2 = v.tolist()
+    return np.array([p0 + dt * v0, p1 + dt * v1, p2 + dt * v2]), v.copy()

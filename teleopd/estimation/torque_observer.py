@@ -36,12 +36,13 @@ URDF's joint damping are not in the model, so they appear in ``tau_hat`` as oper
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from teleopd.errors import ConfigError
-from teleopd.types import FloatArray, float_list
+from teleopd.types import FloatArray, fast_frozen_init, float_list
 
 _N_JOINTS = 4
 """theta_H has four joints."""
@@ -88,6 +89,7 @@ class TorqueObserverParams:
         object.__setattr__(self, "_gain_rows", tuple(tuple(row) for row in k.tolist()))
 
 
+@fast_frozen_init
 @dataclass(frozen=True)
 class TorqueObserverState:
     """State of Eq. (13).
@@ -143,34 +145,74 @@ def torque_observer_step(
     at the rate K_I; pass the time since the last accepted step as dt_s to shrink it). Hot-loop safe
     (two 4x4 matrix-vector products, in plain floats: about 11 us on the 2-core dev VM).
     """
-    if not 0.0 <= dt_s < math.inf:
+    prev = state.known_rate_prev_nm
+    out = torque_observer_step_floats(
+        state.integral_nm_s.tolist(),
+        state.momentum0.tolist(),
+        state.tau_hat_nm.tolist(),
+        None if prev is None else float_list(prev),
+        float_list(mass_matrix),
+        float_list(coriolis_matrix),
+        float_list(gravity_nm),
+        float_list(theta_dot_rad_s),
+        float_list(tau_h_nm),
+        params,
+        dt_s,
+    )
+    if out is None:
         return state, state.tau_hat_nm
+    h0, h1, h2, h3, i0, i1, i2, i3, b0, b1, b2, b3 = out
+    tau_hat = np.array([h0, h1, h2, h3])
+    integral = np.array([i0, i1, i2, i3])
+    known_rate = np.array([b0, b1, b2, b3])
+    return TorqueObserverState(integral, state.momentum0, tau_hat, known_rate), tau_hat
+
+
+def torque_observer_step_floats(
+    integral_nm_s: Sequence[float],
+    momentum0: Sequence[float],
+    tau_hat_nm: Sequence[float],
+    known_rate_prev_nm: Sequence[float] | None,
+    mass_matrix: Sequence[Sequence[float]],
+    coriolis_matrix: Sequence[Sequence[float]],
+    gravity_nm: Sequence[float],
+    theta_dot_rad_s: Sequence[float],
+    tau_h_nm: Sequence[float],
+    params: TorqueObserverParams,
+    dt_s: float,
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float] | None:
+    """Eq. (13), one step, in plain floats: the arithmetic of :func:`torque_observer_step`.
+
+    Inputs: the state's fields as 4-lists (``known_rate_prev_nm`` None before the first step), M and C
+    as rows (4x4), G, theta_dot and tau_H as 4-lists, in the units of :func:`torque_observer_step`.
+    Output: ``(tau_hat (4), integral (4), known_rate (4))``, the new estimate (N m) and the new state's
+    integral (N m s) and ``tau_H + C^T theta_dot - G`` sample (N m); None when the step is held
+    (non-finite input or state, or dt_s < 0). Pure; for the hot loop.
+    """
+    if not 0.0 <= dt_s < math.inf:
+        return None
     # Plain floats, unrolled over the four joints (numpy's per-call cost dominates at 4x4).
-    (m00, m01, m02, m03), (m10, m11, m12, m13), (m20, m21, m22, m23), (m30, m31, m32, m33) = float_list(
-        mass_matrix
-    )
-    (c00, c01, c02, c03), (c10, c11, c12, c13), (c20, c21, c22, c23), (c30, c31, c32, c33) = float_list(
-        coriolis_matrix
-    )
-    v0, v1, v2, v3 = float_list(theta_dot_rad_s)
-    t0, t1, t2, t3 = float_list(tau_h_nm)
-    g0, g1, g2, g3 = float_list(gravity_nm)
+    (m00, m01, m02, m03), (m10, m11, m12, m13), (m20, m21, m22, m23), (m30, m31, m32, m33) = mass_matrix
+    (c00, c01, c02, c03), (c10, c11, c12, c13), (c20, c21, c22, c23), (c30, c31, c32, c33) = coriolis_matrix
+    v0, v1, v2, v3 = theta_dot_rad_s
+    t0, t1, t2, t3 = tau_h_nm
+    g0, g1, g2, g3 = gravity_nm
     # b = tau_H + C^T theta_dot - G
     b0 = t0 + (v0 * c00 + v1 * c10 + v2 * c20 + v3 * c30) - g0
     b1 = t1 + (v0 * c01 + v1 * c11 + v2 * c21 + v3 * c31) - g1
     b2 = t2 + (v0 * c02 + v1 * c12 + v2 * c22 + v3 * c32) - g2
     b3 = t3 + (v0 * c03 + v1 * c13 + v2 * c23 + v3 * c33) - g3
-    prev = state.known_rate_prev_nm
+    prev = known_rate_prev_nm
     if prev is None:
         a0, a1, a2, a3 = b0, b1, b2, b3
     else:
-        p0, p1, p2, p3 = float_list(prev)
+        p0, p1, p2, p3 = prev
         a0, a1, a2, a3 = 0.5 * (b0 + p0), 0.5 * (b1 + p1), 0.5 * (b2 + p2), 0.5 * (b3 + p3)
-    h0, h1, h2, h3 = float_list(state.tau_hat_nm)
-    i0, i1, i2, i3 = float_list(state.integral_nm_s)
+    h0, h1, h2, h3 = tau_hat_nm
+    i0, i1, i2, i3 = integral_nm_s
     i0, i1 = i0 + dt_s * (a0 + h0), i1 + dt_s * (a1 + h1)
     i2, i3 = i2 + dt_s * (a2 + h2), i3 + dt_s * (a3 + h3)
-    o0, o1, o2, o3 = float_list(state.momentum0)
+    o0, o1, o2, o3 = momentum0
     # e = M theta_dot - integral - p0; tau_hat = K_I e
     e0 = (m00 * v0 + m01 * v1 + m02 * v2 + m03 * v3) - i0 - o0
     e1 = (m10 * v0 + m11 * v1 + m12 * v2 + m13 * v3) - i1 - o1
@@ -190,8 +232,5 @@ def torque_observer_step(
     # Every element of every input and of the state enters a product or a sum on the way to tau_hat (in
     # plain floats 0 * inf and 0 * NaN are NaN, so a zero theta_dot hides nothing), so one sum checks all.
     if not math.isfinite(h0 + h1 + h2 + h3):
-        return state, state.tau_hat_nm
-    tau_hat = np.array([h0, h1, h2, h3])
-    integral = np.array([i0, i1, i2, i3])
-    known_rate = np.array([b0, b1, b2, b3])
-    return TorqueObserverState(integral, state.momentum0, tau_hat, known_rate), tau_hat
+        return None
+    return h0, h1, h2, h3, i0, i1, i2, i3, b0, b1, b2, b3

@@ -304,6 +304,24 @@ class HapticArmModel:
         a: FloatArray = pin.aba(self._model, self._data, q_rad, v_rad_s, tau_nm)
         return a
 
+    def tick_terms(
+        self, q_rad: FloatArray, v_rad_s: FloatArray
+    ) -> tuple[list[list[float]], list[list[float]], list[float], list[float], list[list[float]]]:
+        """Everything one haptic tick needs, as plain-float (nested) lists, in one call.
+
+        ``(M rows (4x4) kg m^2, C rows (4x4) N m s, G (4) N m, tip position (3) m, tip Jacobian rows
+        (3x4) m/rad)``: the values of :meth:`dynamics` and :meth:`kinematics` (the same Pinocchio calls,
+        in the same order), without their intermediate arrays, for the haptic core's plain-float laws.
+        Hot-loop safe.
+        """
+        model, data, frame_id = self._model, self._data, self._tip_frame_id
+        m: list[list[float]] = pin.crba(model, data, q_rad).tolist()
+        c: list[list[float]] = pin.computeCoriolisMatrix(model, data, q_rad, v_rad_s).tolist()
+        g: list[float] = pin.computeGeneralizedGravity(model, data, q_rad).tolist()
+        j6 = pin.computeFrameJacobian(model, data, q_rad, frame_id, self._world_aligned)
+        tip: list[float] = pin.updateFramePlacement(model, data, frame_id).translation.tolist()
+        return m, c, g, tip, j6[:3].tolist()
+
     # ------------------------------------------------------------------ kinematics
 
     def tip_position(self, q_rad: FloatArray) -> FloatArray:

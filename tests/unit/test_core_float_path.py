@@ -1,0 +1,233 @@
+"""The cores' plain-float hot path computes exactly what the array laws compute, and the fast records stay
+frozen dataclasses.
+
+ControlCore and HapticCore call the laws' ``*_floats`` forms on state they keep as floats (for speed). These
+tests compose the public array laws by hand, in the order the module docstring of teleopd.core gives, and
+require bit-for-bit equal outputs over many ticks of varied inputs: a core that skipped, reordered or
+changed a law would fail them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from teleopd.config import load_raw
+from teleopd.control.haptic import (
+    AdmittanceState,
+    GripperState,
+    admittance_step,
+    gripper_step,
+)
+from teleopd.control.thrust_model import normalized_thrust
+from teleopd.control.uam import (
+    applied_thrust_vector,
+    arm_joint_targets,
+    attitude_rate_command,
+    body_to_world_velocity,
+    extract_thrust_attitude,
+    position_control,
+    teleop_velocity_body,
+    wrap_angle_rad,
+)
+from teleopd.core import ControlCore, ControlInputs, HapticCore, HapticInputs, body_to_haptic
+from teleopd.estimation.detector import ExtractionDetector
+from teleopd.estimation.force_observer import force_observer_init, force_observer_step
+from teleopd.estimation.torque_observer import torque_observer_init, torque_observer_step
+from teleopd.phase import Phase, PhaseInputs, phase_init, phase_step
+from teleopd.safety import safe_arm_goal, safe_haptic_goal, safe_setpoint
+from teleopd.types import fast_frozen_init
+from teleopd.wiring import RuntimeParams, build_params
+
+DT_C = 1 / 250
+DT_H = 1 / 500
+
+
+@pytest.fixture(scope="module")
+def params() -> RuntimeParams:
+    return build_params(load_raw())
+
+
+def _control_inputs(rng: np.random.Generator, k: int) -> ControlInputs:
+    # Every 37th tick the state is stale and every 53rd the haptic reading: the invalid paths too.
+    return ControlInputs(
+        t_s=k * DT_C,
+        p_m=np.array([0.0, 0.0, 1.5]) + rng.normal(0, 0.05, 3),
+        v_m_s=rng.normal(0, 0.2, 3),
+        state_valid=k % 37 != 0,
+        euler_rad=rng.normal(0, 0.05, 3),
+        attitude_valid=True,
+        p_h_m=rng.normal(0, 0.05, 3),
+        haptic_gripper_rad=float(rng.uniform(0.0, 0.6)),
+        haptic_valid=k % 53 != 0,
+        yaw_cmd_rad=float(rng.normal(0, 0.3)),
+    )
+
+
+def test_control_core_equals_the_array_laws_composed_in_order(params: RuntimeParams) -> None:
+    # given a core and, beside it, the same laws composed by hand on arrays
+    c = params.control
+    core = ControlCore(c, np.array([0.0, 0.0, 1.5]), np.zeros(3), 0.0, DT_C)
+    obs_c = force_observer_init(np.zeros(3), c.observer_control)
+    obs_d = force_observer_init(np.zeros(3), c.observer_detection)
+    f_c = np.zeros(3)
+    detector = ExtractionDetector(c.detector, np.zeros(3), DT_C)
+    phase = phase_init(np.array([0.0, 0.0, 1.5]))
+    yaw_d, arm_goal = 0.0, np.zeros(3)
+    thrust = c.position_control.mass_kg * c.position_control.gravity_m_s2
+    rng = np.random.default_rng(7)
+    for k in range(1, 600):
+        x = _control_inputs(rng, k)
+        # when both take the tick
+        out = core.step(x, DT_C)
+        valid = x.state_valid and x.attitude_valid
+        yaw = float(x.euler_rad[2]) if valid else yaw_d
+        if valid:
+            u_c = applied_thrust_vector(thrust, x.euler_rad)
+            obs_c, f_c = force_observer_step(obs_c, x.v_m_s, u_c, c.observer_control, DT_C)
+            obs_d, f_d = force_observer_step(obs_d, x.v_m_s, u_c, c.observer_detection, DT_C)
+            det = detector.update(f_d, DT_C)
+        else:
+            det = detector.update(np.full(3, np.nan), DT_C)
+        v_body = teleop_velocity_body(x.p_h_m, c.teleop) if x.haptic_valid else np.zeros(3)
+        err = wrap_angle_rad(x.yaw_cmd_rad - yaw_d)
+        step = c.yaw_rate_max_rad_s * DT_C
+        yaw_d = wrap_angle_rad(yaw_d + min(max(err, -step), step))
+        phase, ph = phase_step(
+            phase,
+            PhaseInputs(
+                x.t_s,
+                x.p_m,
+                x.v_m_s,
+                body_to_world_velocity(v_body, yaw),
+                det.above_threshold and det.valid,
+                det.rate_norm_n_s,
+                valid,
+            ),
+            c.phase,
+            DT_C,
+        )
+        if valid:
+            u_d = position_control(x.p_m, x.v_m_s, ph.p_d_m, ph.v_d_m_s, f_c, c.position_control)
+            ta = extract_thrust_attitude(u_d, x.euler_rad, c.thrust)
+            euler_d = np.array([ta.roll_d_rad, ta.pitch_d_rad, yaw_d])
+            safe = safe_setpoint(
+                attitude_rate_command(euler_d, x.euler_rad, c.attitude), ta.thrust_n, c.safety
+            )
+            assert safe is not None
+            rates, thrust, clamped = safe
+            clamped = clamped or ta.saturated
+        else:
+            euler_d, rates, clamped = np.array([0.0, 0.0, yaw_d]), np.zeros(3), False
+        arm = arm_joint_targets(
+            x.euler_rad if valid else np.zeros(3),
+            x.haptic_gripper_rad if x.haptic_valid else math.nan,
+            c.arm_map,
+        )
+        arm_goal, arm_clamped = safe_arm_goal(arm, arm_goal, c.safety)
+        # then every output is the same, bit for bit
+        np.testing.assert_array_equal(out.f_control_n, f_c)
+        np.testing.assert_array_equal(out.detector.rate_n_s, det.rate_n_s)
+        np.testing.assert_array_equal(out.p_d_m, ph.p_d_m)
+        np.testing.assert_array_equal(out.v_d_m_s, ph.v_d_m_s)
+        np.testing.assert_array_equal(out.euler_d_rad, euler_d)
+        np.testing.assert_array_equal(out.body_rate_d_rad_s, rates)
+        np.testing.assert_array_equal(out.arm_joint_d_rad, arm_goal)
+        assert out.thrust_n == thrust
+        assert out.thrust_normalized == normalized_thrust(thrust, c.thrust_model)
+        assert out.send_setpoint == valid
+        assert out.clamped == (clamped or arm_clamped)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        fc0, fc1, fc2 = f_c.tolist()
+        np.testing.assert_array_equal(out.f_feedback_body_n, [cy * fc0 + sy * fc1, -sy * fc0 + cy * fc1, fc2])
+
+
+def test_haptic_core_equals_the_array_laws_composed_in_order(params: RuntimeParams) -> None:
+    # given a haptic core and the same laws composed by hand on arrays (nominal phase)
+    h, model = params.haptic, params.model
+    theta = np.array([0.0, 0.05, -0.05, 0.0])
+    core = HapticCore(model, h, theta, np.zeros(4), 0.3)
+    tip0 = model.tip_position(theta)
+    obs = torque_observer_init(model.mass_matrix(theta), np.zeros(4))
+    adm = AdmittanceState(theta.copy(), np.zeros(4))
+    grip = GripperState(0.3, 0.0)
+    goal, grip_goal = theta.copy(), 0.3
+    rng = np.random.default_rng(3)
+    for k in range(1, 400):
+        # when both take a reading near the previous goal, with torque noise and force feedback
+        theta = goal + rng.normal(0, 1e-3, 4)
+        x = HapticInputs(
+            t_s=k * DT_H,
+            theta_rad=theta,
+            theta_dot_rad_s=rng.normal(0, 0.05, 4),
+            tau_h_nm=rng.normal(0, 0.05, 4),
+            gripper_rad=grip_goal + float(rng.normal(0, 1e-3)),
+            gripper_tau_nm=float(rng.normal(-0.01, 0.01)),
+            valid=True,
+            phase=Phase.NOMINAL,
+            phase_epoch=0,
+            f_feedback_body_n=rng.normal(0, 1.0, 3),
+            feedback_valid=k % 29 != 0,
+        )
+        out = core.step(x, DT_H)
+        mass, cor, grav = model.dynamics(x.theta_rad, x.theta_dot_rad_s)
+        tip, jac = model.kinematics(x.theta_rad)
+        obs, tau_hat = torque_observer_step(
+            obs, mass, cor, grav, x.theta_dot_rad_s, x.tau_h_nm, h.torque_observer, DT_H
+        )
+        f_h = (
+            body_to_haptic(x.f_feedback_body_n, h.axis_map, h.axis_sign) if x.feedback_valid else np.zeros(3)
+        )
+        adm = admittance_step(adm, x.theta_rad, core.theta0_rad, tau_hat, jac, f_h, h.admittance, DT_H)
+        grip = gripper_step(grip, x.gripper_rad, 0.3, -x.gripper_tau_nm, h.gripper, DT_H)
+        goal, grip_goal, clamped = safe_haptic_goal(
+            adm.theta_d_rad, grip.theta_g_d_rad, goal, grip_goal, h.safety, DT_H
+        )
+        # then the goals, the estimate and p_H are the same, bit for bit
+        np.testing.assert_array_equal(out.tau_ext_hat_nm, tau_hat)
+        np.testing.assert_array_equal(out.theta_d_rad, goal)
+        assert out.gripper_d_rad == grip_goal
+        assert out.clamped == clamped
+        np.testing.assert_array_equal(out.p_h_m, tip - tip0)
+
+
+@fast_frozen_init
+@dataclasses.dataclass(frozen=True)
+class _Record:
+    a: float
+    b: np.ndarray
+    c: int | None = None
+
+
+def test_fast_init_records_keep_the_dataclass_contract() -> None:
+    # given a record with the fast constructor
+    r = _Record(1.0, np.zeros(2))
+    # then defaults, keywords, equality, repr and replace behave as the generated ones, and it is frozen
+    assert r.c is None and _Record(a=2.0, b=r.b, c=3).c == 3
+    assert _Record(1.0, r.b) == r and "a=1.0" in repr(r)
+    assert dataclasses.replace(r, c=5).c == 5
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.a = 2.0  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        _Record(1.0)  # type: ignore[call-arg]
+
+
+def test_fast_init_refuses_what_it_cannot_honour() -> None:
+    # given dataclasses with a __post_init__ or a default factory, then the decorator refuses them
+    @dataclasses.dataclass(frozen=True)
+    class WithPost:
+        a: float
+
+        def __post_init__(self) -> None:
+            pass
+
+    @dataclasses.dataclass(frozen=True)
+    class WithFactory:
+        a: list[float] = dataclasses.field(default_factory=list)
+
+    for cls in (WithPost, WithFactory):
+        with pytest.raises(TypeError):
+            fast_frozen_init(cls)
