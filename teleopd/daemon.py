@@ -65,6 +65,11 @@ MAX_PERIODS_PER_TICK = 4
 """Longest time step [periods] the haptic laws take after skipped cycles (a longer stall restarts them
 from a short step rather than integrating a jump)."""
 
+STAGGER_HAPTIC_PERIODS = 0.5
+"""The control, arm, status and diagnostics tasks' deadlines sit this many haptic periods after the
+haptic task's (when the haptic task is the faster): on the real clock two tasks due at the same instant
+run one after the other, so the later one would start late by the other's whole tick."""
+
 COMMAND_TIMEOUT_S = 15.0
 """Longest an operator command may take end to end (the autopilot driver retries within its own
 ``command_timeout_s``; this only bounds a driver that does not answer)."""
@@ -290,6 +295,9 @@ class Daemon:
             for dev in (self.dev.haptic_bus, self.dev.arm_bus, self.dev.autopilot, self.dev.mocap):
                 await dev.open()
             p = self.p
+            # The slower tasks tick half a haptic period after the haptic ones (STAGGER_HAPTIC_PERIODS),
+            # so a control tick never delays the haptic tick due at the same instant.
+            stagger = STAGGER_HAPTIC_PERIODS / p.haptic_hz if p.haptic_hz > p.control_hz else 0.0
             self.scheduler.add("haptic", p.haptic_hz, self._tick_haptic, priority=0)
             self.scheduler.add(
                 "control",
@@ -298,10 +306,13 @@ class Daemon:
                 priority=1,
                 phase_ref=self._mocap_phase_ref if p.control_sync == "mocap" else None,
                 max_slew=p.control_sync_slew,
+                phase_s=stagger,
             )
-            self.scheduler.add("arm_bus", p.arm_bus_hz, self._tick_arm, priority=2)
-            self.scheduler.add("status", p.status_hz, self._tick_status, priority=3)
-            self.scheduler.add("diagnostics", p.diagnostics_hz, self._tick_diagnostics, priority=4)
+            self.scheduler.add("arm_bus", p.arm_bus_hz, self._tick_arm, priority=2, phase_s=stagger)
+            self.scheduler.add("status", p.status_hz, self._tick_status, priority=3, phase_s=stagger)
+            self.scheduler.add(
+                "diagnostics", p.diagnostics_hz, self._tick_diagnostics, priority=4, phase_s=stagger
+            )
             self.ready = True
             self._started_s = self.clock.now()
             if self.hooks is not None:

@@ -104,18 +104,25 @@ class Scheduler:
         priority: int = 0,
         phase_ref: PhaseRef | None = None,
         max_slew: float = 0.005,
+        phase_s: float = 0.0,
     ) -> None:
         """Register a task; ``rate_hz`` must divide the base rate (validated at config load too).
 
         ``phase_ref``/``max_slew``: phase-lock the task's deadlines to a reference (module docstring);
-        ``max_slew`` is the largest step per reference event as a fraction of the period, in (0, 0.5)."""
+        ``max_slew`` is the largest step per reference event as a fraction of the period, in (0, 0.5).
+        ``phase_s``: the grid's initial offset from the common start [s] (e.g. to put a slow task's
+        ticks between a fast one's), in [0, period)."""
         if rate_hz <= 0 or not math.isclose((self._base_hz / rate_hz) % 1.0, 0.0, abs_tol=1e-9):
             raise ValueError(
                 f"task {name!r}: rate {rate_hz} Hz does not divide the base rate {self._base_hz}"
             )
         if not 0.0 < max_slew < 0.5:
             raise ValueError(f"task {name!r}: max_slew {max_slew} is not in (0, 0.5)")
-        self._tasks.append(_TaskState(name, rate_hz, tick, priority, self._window, phase_ref, max_slew))
+        if not 0.0 <= phase_s < 1.0 / rate_hz:
+            raise ValueError(f"task {name!r}: phase_s {phase_s} is not in [0, one period)")
+        task = _TaskState(name, rate_hz, tick, priority, self._window, phase_ref, max_slew)
+        task.offset_s = phase_s
+        self._tasks.append(task)
 
     def start(self, tg: asyncio.TaskGroup) -> list[asyncio.Task[None]]:
         """Start every task in ``tg``; all share one start time so their deadlines line up."""

@@ -305,7 +305,12 @@ def build_devices(params: RuntimeParams, clock: Clock, seed: int) -> Devices:
     if "sim" in drivers.values():
         from drivers.sim.world import World
 
-        world = World(params.sim, seed=seed, haptic_urdf=params.haptic_urdf)
+        world = World(
+            params.sim,
+            seed=seed,
+            haptic_urdf=params.haptic_urdf,
+            simulate_haptic=drivers["haptic_bus"] == "sim",  # else nobody reads the world's haptic arm
+        )
     from drivers.mock import sim_devices, static
 
     def pick(name: str, sim_factory: Any, mock_factory: Any) -> Any:

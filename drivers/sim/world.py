@@ -117,11 +117,16 @@ class World:
         seed: int,
         haptic_urdf: Path,
         hover_position_m: FloatArray | None = None,
+        simulate_haptic: bool = True,
     ):
         """Start in hover at ``hover_position_m`` (default ``sim.uam.start_position_m``), level, at rest,
         thrust = m_true g; UAM arm at ``start_rad``; haptic arm at ``home_rad`` at rest, torque as
         ``torque_enabled_at_start``; operator in ``hover``; time 0. ``seed`` drives every noise source
-        (independent streams for the operator tremor, haptic effort, attitude sensing and mocap)."""
+        (independent streams for the operator tremor, haptic effort, attitude sensing and mocap).
+
+        ``simulate_haptic=False``: the haptic arm and the operator holding it are not integrated (their
+        state stays at the start): for a daemon whose haptic bus is a real device or an emulator with a
+        world of its own, so that nobody pays for physics nobody reads."""
         self.params = params
         dt = params.physics_step_s
         self._dt = dt
@@ -152,6 +157,7 @@ class World:
         self._operator_every = max(1, round(params.operator.update_period_s / dt))
         self._rx, self._ry, self._rz = params.uam_arm.gripper_offset_body_m
         self.nan_commands = 0
+        self.simulate_haptic = simulate_haptic
 
     # ---- time -------------------------------------------------------------------------------------
 
@@ -176,8 +182,8 @@ class World:
         haptic = self.haptic
         operator = self.operator
         mocap = self.mocap
-        every = self._operator_every
-        haptic_every = self._haptic_every
+        every = self._operator_every if self.simulate_haptic else 0
+        haptic_every = self._haptic_every if self.simulate_haptic else 0
         rx = self._rx
         ry = self._ry
         rz = self._rz
@@ -186,7 +192,7 @@ class World:
             t_n = n * dt
             while mocap.next_capture_s <= t_n:
                 self._capture(t_n)
-            operator_due = n % every == 0
+            operator_due = every != 0 and n % every == 0
             # The operator changes only the haptic arm's hand inputs (not the UAM arm, not the plug),
             # so whether the plug updates can be decided before the operator runs.
             closed = arm.q[2] >= arm.closed_rad
@@ -206,7 +212,7 @@ class World:
                     operator.update(t_n, haptic, plug, uam.yaw, (gx, gy, gz), (gvx, gvy, gvz))
                 if plug_due:
                     plug.update(t_n, gx, gy, gz, gvx, gvy, gvz, closed)
-            if (n + 1) % haptic_every == 0:
+            if haptic_every and (n + 1) % haptic_every == 0:
                 haptic.step()
             arm.step()
             uam.step(plug.fx, plug.fy, plug.fz)

@@ -283,6 +283,20 @@ def test_haptic_free_fall_without_damping_conserves_energy_within_1_percent_over
     assert drift < 0.01 * kinetic_max
 
 
+def test_a_world_without_its_haptic_arm_leaves_it_at_rest_and_still_flies_the_uam() -> None:
+    # given a world for a daemon whose haptic bus is elsewhere, with haptic torque off (it would fall)
+    w = world(simulate_haptic=False)
+    w.set_haptic_torque(False)
+    start_pos, _, _ = w.haptic_state()
+    w.command_uam(np.zeros(3), 1.2 * w.params.uam.mass_kg * w.params.gravity_m_s2)
+    w.advance_to(0.3)
+    # then the haptic arm and the operator did not move, while the UAM climbed
+    pos, _, _ = w.haptic_state()
+    assert np.array_equal(pos, start_pos)
+    assert w.operator.phase == "hover"
+    assert w.truth().p_m[2] > w.params.uam.start_position_m[2] + 0.01
+
+
 def test_haptic_lever_holds_against_a_squeeze_and_reads_minus_the_squeeze() -> None:
     arm = haptic_arm()
     arm.squeeze_nm = 0.4
