@@ -18,7 +18,7 @@ rates:
   diagnostics_hz: 1                # /diagnostics/timing and /diagnostics/devices
   status_hz: 10                    # /autopilot/status, the status snapshot of the control socket, STATUS= to systemd
   control_sync: none               # none | mocap: phase-lock the control task's deadlines to mocap arrivals, so a pose is used and its setpoint sent right after it arrives (locks when the mocap rate divides the control rate)
-  control_sync_delay_s: 0.0003     # with control_sync mocap: ticks run this long after a pose's arrival [s] (margin for arrival jitter; less than one control period)
+  control_sync_delay_s: 0.0002     # with control_sync mocap: ticks run this long after a pose's arrival [s] (margin for arrival jitter; less than one control period)
   control_sync_slew: 0.005         # with control_sync mocap: largest phase step per pose, as a fraction of the control period (bounds the instantaneous rate change to 0.5 %)
 
 uam:
