@@ -12,6 +12,8 @@ from teleopd.record.reader import read_run
 from teleopd.runner import run_simulation
 
 DURATION_S = 4.0
+FREE_RUNNING_OFFSET_US = 1000
+"""Free-running control ticks sit half a 500 Hz haptic period after the whole 4 ms (the stagger)."""
 
 
 @pytest.mark.parametrize(("sync", "mocap_hz"), [("mocap", 125.0), ("none", 125.0)])
@@ -35,9 +37,9 @@ def test_control_ticks_lock_onto_the_pose_arrivals_only_when_asked(
     if sync == "mocap":
         # and its phase error has settled (the last pose's arrival + delay on a deadline, to 10 us)
         assert abs(timing[-1]["phase_error_s"]) < 1e-5, timing[-1]
-        # and the grid moved off its free-running phase (ticks no longer on multiples of 4 ms)
+        # and the grid moved off its free-running phase (half a haptic period after the haptic grid)
         offsets = {round((m["t"] % 0.004) * 1e6) for m in states if m["t"] > DURATION_S - 1.0}
-        assert len(offsets) == 1 and 0 < offsets.pop() < 4000
+        assert len(offsets) == 1 and offsets.pop() != FREE_RUNNING_OFFSET_US
     else:
         assert all(t["phase_error_s"] is None for t in timing)
-        assert {round((m["t"] % 0.004) * 1e6) % 4000 for m in states} == {0}
+        assert {round((m["t"] % 0.004) * 1e6) for m in states} == {FREE_RUNNING_OFFSET_US}

@@ -104,11 +104,14 @@ def test_a_nan_attitude_sends_nothing_and_never_a_nan() -> None:
 
 
 def test_a_short_outage_between_diagnostics_messages_is_latched() -> None:
-    rec, _ = run(lambda c: static_devices(c, autopilot=NanAttitudeAutopilot(c, 1.3, 1.4)), 3.0)
+    rec, _ = run(lambda c: static_devices(c, autopilot=NanAttitudeAutopilot(c, 1.3, 1.4)), 3.5)
     states = [(m["t"], m["devices"]["autopilot"]["state"]) for m in rec.messages["/diagnostics/devices"]]
-    # the message after the outage (at t = 2.0) reports it; the ones before and long after do not
-    assert dict(states)[2.0] == "degraded"
-    assert dict(states)[1.0] == "ok"
+    # (one message a second, staggered a fraction of a haptic period after the whole second)
+    by_second = {round(t): state for t, state in states}
+    assert len(by_second) == len(states)
+    # the message after the outage (at t ~ 2.0) reports it; the ones before and long after do not
+    assert by_second[2] == "degraded"
+    assert by_second[1] == "ok"
     assert states[-1][1] == "ok"
 
 
