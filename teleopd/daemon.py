@@ -53,7 +53,7 @@ from teleopd.phase import Mode, Phase
 from teleopd.ports import Clock, Recorder
 from teleopd.safety import is_fresh
 from teleopd.scheduler import Scheduler
-from teleopd.types import FloatArray
+from teleopd.types import FloatArray, all_finite
 from teleopd.wiring import Devices, RuntimeParams
 
 _log = structlog.get_logger("teleopd.daemon")
@@ -359,7 +359,7 @@ class Daemon:
             while True:
                 pose: MocapPose = await self.dev.mocap.wait_pose()
                 send_to_autopilot(pose)  # EKF2's external vision (the driver drops invalid poses)
-                if pose.tracking_valid and bool(np.all(np.isfinite(pose.position_m))):
+                if pose.tracking_valid and all_finite(pose.position_m):
                     self._mocap_arrival_s = self.clock.now()
                     self._mocap = mocap_filter_update(
                         self._mocap, pose.stamp_s, pose.position_m, self.p.mocap_filter
