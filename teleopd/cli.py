@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import signal
 import sys
 import time
@@ -169,6 +170,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="PX4 mode the emulated autopilot starts in (POSCTL: the operator must ask for offboard)",
     )
     p.add_argument("--natnet-version", default="4.1", metavar="V", help="NatNet framing: 4.1 or 3.1")
+    p.add_argument(
+        "--truth-out",
+        type=Path,
+        default=None,
+        metavar="TRUTH.mcap",
+        help="also record the world's /sim/truth (UAM, plug, operator phase) to this MCAP",
+    )
+    p.add_argument("--truth-hz", type=float, default=50.0, help="rate of --truth-out [Hz] (default 50)")
     p.add_argument(
         "--ephemeral-ports",
         action="store_true",
@@ -537,6 +546,8 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     from teleopd.wiring import run_emulators
 
     devices = args.devices or ["haptic_bus", "arm_bus", "autopilot", "mocap"]
+    if not (math.isfinite(args.truth_hz) and args.truth_hz > 0):
+        raise _UsageError(f"--truth-hz: found {args.truth_hz}, expected a rate > 0 Hz, e.g. 50")
     for d in devices:
         if d not in ("haptic_bus", "arm_bus", "autopilot", "mocap"):
             raise _UsageError(f"unknown device {d!r}; expected haptic_bus, arm_bus, autopilot or mocap")
@@ -561,6 +572,8 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         },
         on_ready=ready,
         install_signals=_stop_on_signals,
+        truth_out=args.truth_out,
+        truth_hz=args.truth_hz,
     )
     return EXIT_OK
 

@@ -125,6 +125,19 @@ class HealthLatch:
         return out
 
 
+def sim_truth_record(sample: Any, t_s: float) -> dict[str, Any]:
+    """The ``/sim/truth`` message of one world truth sample (``drivers.sim.world.TruthSample``) at
+    ``t_s``: the daemon records it in simulation, ``teleopd emulate --truth-out`` beside the emulators."""
+    return {
+        "t": t_s,
+        "p_m": sample.p_m,
+        "f_ext_n": sample.f_ext_n,
+        "attached": bool(sample.attached),
+        "t_release": sample.t_release_s,
+        "operator_phase": sample.operator_phase,
+    }
+
+
 class Daemon:
     """One run of teleopd over a set of devices, a clock and a recorder."""
 
@@ -545,19 +558,7 @@ class Daemon:
         )
         world = self.dev.world
         if world is not None:
-            tr = world.truth_sample()  # the fields below, without the full Truth's kinematics
-            rec.offer_nowait(
-                "/sim/truth",
-                now,
-                {
-                    "t": now,
-                    "p_m": tr.p_m,
-                    "f_ext_n": tr.f_ext_n,
-                    "attached": bool(tr.attached),
-                    "t_release": tr.t_release_s,
-                    "operator_phase": tr.operator_phase,
-                },
-            )
+            rec.offer_nowait("/sim/truth", now, sim_truth_record(world.truth_sample(), now))
 
     async def _tick_arm(self, deadline_s: float) -> None:
         goal = self._control_box.arm_goal_rad

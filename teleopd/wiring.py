@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from teleopd.clock import realtime_event_loop
-from teleopd.config import RawConfig, load_raw
+from teleopd.config import RawConfig, dump_yaml, load_raw
 from teleopd.control.haptic import AdmittanceParams, GripperParams, HapticRecoveryParams
 from teleopd.control.thrust_model import ThrustModelParams
 from teleopd.control.uam import (
@@ -359,15 +359,25 @@ def run_emulators(
     options: Mapping[str, Mapping[str, Any]],
     on_ready: Callable[[dict[str, str]], None],
     install_signals: Callable[[Callable[[], None]], None],
+    truth_out: Path | None = None,
+    truth_hz: float = 50.0,
 ) -> None:
     """``teleopd emulate``: wire-level emulators of ``devices`` over one simulated world (the scenario's
     sim section) on the monotonic clock, until a signal; ``on_ready`` gets the ``--set`` overrides that
-    point ``teleopd run`` at them."""
+    point ``teleopd run`` at them. ``truth_out``: also record the world's ``/sim/truth`` at ``truth_hz``
+    to that MCAP (stamped on this process's clock: seconds since the emulators started), so a rehearsal
+    shows what really happened beside the daemon's own recording.
+
+    Raises:
+        TeleopdError: the truth recording failed (e.g. a full disk), after the emulators stopped.
+    """
     import asyncio
 
     from drivers.emulators.serve import serve
     from drivers.sim.world import World
     from teleopd.clock import MonotonicClock
+    from teleopd.daemon import sim_truth_record
+    from teleopd.record.writer import McapRecorder
 
     params = load_params([scenario, *config_files], list(overrides))
     clock = MonotonicClock()
@@ -383,13 +393,38 @@ def run_emulators(
     for bus in ("haptic_bus", "arm_bus"):
         merged.setdefault(bus, {}).setdefault("preset", _servo_preset(params.raw.values["devices"][bus]))
 
+    recorder: McapRecorder | None = None
+    if truth_out is not None:
+        recorder = McapRecorder(truth_out, queue_size=params.recorder_queue_size)
+        meta = {"config_yaml": dump_yaml(params.raw), "seed": str(seed), "recorded_by": "teleopd emulate"}
+        recorder.start({"teleopd": meta})
+
+    async def record_truth(rec: McapRecorder) -> None:
+        period_s = 1.0 / truth_hz
+        t = clock.now()
+        while True:
+            t += period_s
+            await clock.sleep_until(t)
+            now = clock.now()
+            world.advance_to(now)
+            rec.offer_nowait("/sim/truth", now, sim_truth_record(world.truth_sample(), now))
+
     async def main() -> None:
         stop = asyncio.Event()
         install_signals(stop.set)
-        await serve(devices, world, clock, merged, stop, on_ready)
+        truth = asyncio.ensure_future(record_truth(recorder)) if recorder is not None else None
+        try:
+            await serve(devices, world, clock, merged, stop, on_ready)
+        finally:
+            if truth is not None:
+                truth.cancel()
 
-    with asyncio.Runner(loop_factory=realtime_event_loop) as runner:
-        runner.run(main())
+    try:
+        with asyncio.Runner(loop_factory=realtime_event_loop) as runner:
+            runner.run(main())
+    finally:
+        if recorder is not None:
+            recorder.close()
 
 
 def _servo_preset(section: Mapping[str, Any]) -> dict[str, int | list[int]]:

@@ -19,7 +19,10 @@ from teleopd.report import compute_report
 def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
     emulate = subprocess.Popen(
-        [sys.executable, "-m", "teleopd", "emulate", "--ephemeral-ports"],
+        [
+            *(sys.executable, "-m", "teleopd", "emulate", "--ephemeral-ports"),
+            *("--truth-out", str(tmp_path / "truth.mcap")),
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -64,9 +67,13 @@ def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) 
     assert len(recording.messages["/haptic/state"]) > 2000, "the haptic loop ran on the wire"
     assert "/sim/truth" not in recording.messages, "no simulated device in the daemon"
     # and nothing non-finite anywhere, every device healthy most of the time
-    # (not asserted: the mission's outcome. On the shared 2-core CI machine the haptic loop reaches
-    # ~180-250 Hz over the emulated bus instead of 500 Hz; see the README's "Rehearsing on the wire".)
+    # (not asserted: the mission's outcome. The grasp does not complete on the wire yet; see the
+    # README's "Rehearsing on the wire".)
     assert compute_report(recording).nan_count == 0
+    # and the emulators' world (its own truth recording) saw the person fly the UAM toward the socket
+    truth = read_run(tmp_path / "truth.mcap").messages["/sim/truth"]
+    assert "approach" in {m["operator_phase"] for m in truth}
+    assert truth[-1]["p_m"][0] - truth[0]["p_m"][0] > 0.3, "the UAM flew toward the socket (0.6 m ahead)"
     health = [m["devices"] for m in recording.messages["/diagnostics/devices"]]
     for name in ("autopilot", "mocap"):  # (a loaded machine may degrade a second here and there)
         assert sum(h[name]["state"] == "ok" for h in health) > len(health) / 2, name
