@@ -382,6 +382,8 @@ def run_emulators(
     params = load_params([scenario, *config_files], list(overrides))
     clock = MonotonicClock()
     world = World(params.sim, seed=seed, haptic_urdf=params.haptic_urdf)
+    if "autopilot" in devices:
+        world.hold_operator()  # the person starts when the daemon's first setpoint arrives
     thrust = params.control.thrust_model
     merged = {name: dict(opts) for name, opts in options.items()}
     merged.setdefault("autopilot", {}).update(

@@ -826,6 +826,8 @@ class Px4Emulator:
             self.counters["setpoints_ignored"] += 1
             return
         self._setpoints_received += 1
+        if self._setpoints_received == 1:
+            self._plant.note_controller_up(now)
         self._setpoint = record
         if thrust_u is not None:
             self._setpoint_thrust_n = thrust_from_normalized(thrust_u, self._thrust_model)

@@ -83,6 +83,9 @@ class Plant(Protocol):
     def command(self, body_rate_rad_s: Vec3, thrust_n: float) -> None:
         """Hold a body-rate setpoint [rad/s, body FLU] and collective thrust [N] from now on."""
 
+    def note_controller_up(self, t_s: float) -> None:
+        """The offboard controller's first setpoint arrived at ``t_s`` [s] (a world starts its person)."""
+
 
 class WorldPlant:
     """The simulated world's UAM (see the module docstring). The world may be shared with other devices."""
@@ -130,6 +133,11 @@ class WorldPlant:
     def command(self, body_rate_rad_s: Vec3, thrust_n: float) -> None:
         self._world.command_uam(np.array(body_rate_rad_s, dtype=np.float64), float(thrust_n))
         self._cache = None  # the thrust of a later sample may differ even at the same time
+
+    def note_controller_up(self, t_s: float) -> None:
+        note = getattr(self._world, "note_controller_up", None)
+        if note is not None:
+            note(t_s)
 
 
 class PointMassPlant:
@@ -219,6 +227,9 @@ class PointMassPlant:
         if math.isfinite(wx + wy + wz + thrust):
             self._w = (wx, wy, wz)
             self._thrust_n = max(0.0, thrust)
+
+    def note_controller_up(self, t_s: float) -> None:
+        """Nothing to start on a point mass."""
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,8 @@ class Operator:
         self._rng = rng
         self.phase = "hover"
         self.t_phase_s = 0.0
+        self.waiting = False
+        """True: the person keeps hovering until :meth:`start` (a rehearsal waits for the daemon)."""
         self.intent_m = [0.0, 0.0, 0.0]
         self.correction_m = [0.0, 0.0, 0.0]
         self.squeeze_nm = 0.0
@@ -58,6 +60,16 @@ class Operator:
         self._tremor: list[float] = (rng.standard_normal(3) * params.tremor_std_n).tolist()
         self._block: list[list[float]] = []
         self._block_i = 0
+
+    def wait_for_start(self) -> None:
+        """Hover (hands on, no intent) until :meth:`start`: as a person waits for the system to be up."""
+        self.waiting = True
+
+    def start(self, t_s: float) -> None:
+        """End a :meth:`wait_for_start`: ``hover_duration_s`` of hover from ``t_s`` [s], then the scenario."""
+        if self.waiting:
+            self.waiting = False
+            self.t_phase_s = t_s
 
     def _enter(self, phase: str, t_s: float) -> None:
         self.phase = phase
@@ -105,7 +117,7 @@ class Operator:
         grip_speed_m_s = math.sqrt(grip_v[0] ** 2 + grip_v[1] ** 2 + grip_v[2] ** 2)
         phase = self.phase
         if phase == "hover":
-            if t_s - self.t_phase_s >= p.hover_duration_s:
+            if not self.waiting and t_s - self.t_phase_s >= p.hover_duration_s:
                 self._enter("approach", t_s)
         elif phase == "approach":
             if plug.distance_m(gx, gy, gz) <= p.approach_done_distance_m and (

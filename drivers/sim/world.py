@@ -255,6 +255,17 @@ class World:
         if self._finite(wx, wy, wz, thrust):
             self.uam.command(wx, wy, wz, thrust)
 
+    def hold_operator(self) -> None:
+        """The person hovers with hands on the device until :meth:`note_controller_up` (``teleopd
+        emulate``: the world starts before the daemon; without this the person would already be
+        reaching for the socket, device displaced, when the daemon takes its start pose as home)."""
+        self.operator.wait_for_start()
+
+    def note_controller_up(self, t_s: float) -> None:
+        """The controller flies the UAM from ``t_s`` [s] on (its first setpoint reached the autopilot):
+        a held person starts the scenario (``hover_duration_s``, then the approach). Idempotent."""
+        self.operator.start(t_s)
+
     def command_uam_arm(self, goal_rad: FloatArray) -> None:
         """Goal positions [rad] of arm joint 1, arm joint 2 and the gripper (closing = increasing)."""
         g0, g1, g2 = _floats(goal_rad)

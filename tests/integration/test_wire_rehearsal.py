@@ -15,6 +15,10 @@ import yaml
 from teleopd.record.reader import read_run
 from teleopd.report import compute_report
 
+DURATION_S = 24
+"""Daemon seconds: the plug comes out ~16 s after the daemon's first setpoint (the world's person waits
+for it), recovery lasts T_e = 5 s."""
+
 
 def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
@@ -35,12 +39,12 @@ def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) 
         command = emulate.stdout.readline().split()
         assert command[:2] == ["teleopd", "run"]
         out = tmp_path / "wire.mcap"
-        # when the daemon flies the scenario (the plug comes out ~15 s into the world's time)
+        # when the daemon flies the scenario (the plug comes out ~16 s after its first setpoint)
         run = subprocess.run(
             [
                 *(sys.executable, "-m", "teleopd", "run", *command[2:]),
                 *("--set", f"service.control_socket={tmp_path / 'ctl.sock'}"),
-                *("--out", str(out), "--duration", "21"),
+                *("--out", str(out), "--duration", str(DURATION_S)),
             ],
             capture_output=True,
             text=True,
@@ -67,13 +71,17 @@ def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) 
     assert len(recording.messages["/haptic/state"]) > 2000, "the haptic loop ran on the wire"
     assert "/sim/truth" not in recording.messages, "no simulated device in the daemon"
     # and nothing non-finite anywhere, every device healthy most of the time
-    # (not asserted: the mission's outcome. The grasp does not complete on the wire yet; see the
-    # README's "Rehearsing on the wire".)
     assert compute_report(recording).nan_count == 0
-    # and the emulators' world (its own truth recording) saw the person fly the UAM toward the socket
+    # and the mission happened: in the emulators' world (its own truth recording) the person waited for
+    # the daemon, flew the UAM to the socket, grasped and pulled the plug out; the daemon detected the
+    # extraction and flew one recovery
     truth = read_run(tmp_path / "truth.mcap").messages["/sim/truth"]
-    assert "approach" in {m["operator_phase"] for m in truth}
-    assert truth[-1]["p_m"][0] - truth[0]["p_m"][0] > 0.3, "the UAM flew toward the socket (0.6 m ahead)"
+    phases = [m["operator_phase"] for m in truth]
+    assert phases[0] == "hover" and {"approach", "grasp", "pull"} <= set(phases), sorted(set(phases))
+    assert any(m["t_release"] is not None for m in truth), "the plug came out"
+    recovery = [m for m in recording.messages["/phase"] if m["phase"] == "recovery"]
+    assert recovery, "the daemon detected the extraction"
+    assert len({m["t_e"] for m in recovery}) == 1, "one detection, one recovery"
     health = [m["devices"] for m in recording.messages["/diagnostics/devices"]]
     for name in ("autopilot", "mocap"):  # (a loaded machine may degrade a second here and there)
         assert sum(h[name]["state"] == "ok" for h in health) > len(health) / 2, name

@@ -297,6 +297,24 @@ def test_a_world_without_its_haptic_arm_leaves_it_at_rest_and_still_flies_the_ua
     assert w.truth().p_m[2] > w.params.uam.start_position_m[2] + 0.01
 
 
+def test_a_held_person_hovers_until_the_controller_is_up_then_runs_the_scenario_from_there() -> None:
+    # given a world whose person waits for the controller (teleopd emulate)
+    w = world()
+    w.hold_operator()
+    hover_s = w.params.operator.hover_duration_s
+    # when time passes with no controller: still hovering, hands on, no intent
+    w.advance_to(hover_s + 3.0)
+    assert w.operator.phase == "hover" and w.operator.intent_m == [0.0, 0.0, 0.0]
+    # when the controller's first setpoint arrives at t0: hover_duration_s more, then the approach
+    t0 = w.t_s
+    w.note_controller_up(t0)
+    w.note_controller_up(t0 + 0.5)  # idempotent: a later call does not restart the hover
+    w.advance_to(t0 + hover_s - 0.05)
+    assert w.operator.phase == "hover"
+    w.advance_to(t0 + hover_s + 0.1)
+    assert w.operator.phase == "approach"
+
+
 def test_haptic_lever_holds_against_a_squeeze_and_reads_minus_the_squeeze() -> None:
     arm = haptic_arm()
     arm.squeeze_nm = 0.4
