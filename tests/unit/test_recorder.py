@@ -457,6 +457,8 @@ def test_a_busy_producer_encodes_batches_itself_and_everything_round_trips_in_or
     recorder = McapRecorder(recorder_path)
     recorder.start(METADATA)
     assert first_look.wait(30.0), "the drain thread looked once"
+    with recorder._flush_lock:  # ... and has left its critical section (it now sleeps for 60 s)
+        pass
     # when it records them, then some batches were encoded by the offers themselves
     for message in messages:
         assert recorder.offer_nowait(*message)
