@@ -1,12 +1,19 @@
 """The real ``ServoBus`` over dynamixel-sdk: one Protocol 2.0 bus, one worker thread (teleopd.ports.ServoBus).
 
-Threading. Every SDK call runs on the bus's own worker thread (:class:`_Worker`), which owns the port;
-the event loop only hands it jobs and awaits their results with a timeout. :meth:`DynamixelBus.read`
-submits one read cycle and awaits it for at most ``read_wait_timeout_s`` (then it returns the last
-reading marked invalid; a cycle still running is joined by the next read, never queued twice).
-:meth:`DynamixelBus.write_goals` puts the goals in a one-slot mailbox and wakes the worker: the goal
-write is a broadcast SYNC WRITE with no status packet, so there is nothing on the wire to wait for, and
-a newer goal replaces one not yet sent (never a backlog). Loop cost per tick: a few microseconds each.
+Threading. Every SDK call runs on the bus's own worker thread (:class:`_Worker`); one
+``threading.Lock`` per bus says who uses the port: the worker for each job and its upkeep, or the event
+loop for a *direct exchange*. A healthy bus (``hot_cycle: loop``: port up, every servo answering, no
+safe state) runs its hot cycle on the loop: :meth:`DynamixelBus.write_goals` builds the goal SYNC WRITE
+(:mod:`drivers.dynamixel.wire`, byte-identical to the SDK's) and, with ``read_ahead``, sends the next
+(FAST) SYNC READ in the same ``os.write``; the reply is collected with ``loop.add_reader`` until it is
+complete or its reply timeout passes, then taken into the bus state (:meth:`DynamixelBus._absorb`, the
+same as for worker cycles) and handed to the next :meth:`DynamixelBus.read`, which so never waits for a
+round trip (without ``read_ahead``, read() starts the exchange and awaits it). A bus with a stale servo,
+a failed port or in its safe state cycles on the worker instead: read() submits one read cycle and
+awaits it for at most ``read_wait_timeout_s`` (then it returns the last reading marked invalid; a cycle
+still running is joined by the next read, never queued twice), and write_goals() puts the goals in a
+one-slot mailbox for the worker (a newer goal replaces one not yet sent, never a backlog). The goal
+write is a broadcast SYNC WRITE with no status packet either way.
 
 Start-up (:meth:`DynamixelBus.open`, on the worker): open the port; check the USB latency timer
 (:mod:`drivers.dynamixel.latency`); ping every configured id (``startup_tries``) and check its model;
@@ -160,7 +167,7 @@ class DynamixelBusStatistics:
 
 
 class _Servo:
-    """One servo's state. Owned by the worker thread; the loop only reads floats from it."""
+    """One servo's state. Changed only by the port lock's holder (worker or a direct exchange on the loop)."""
 
     __slots__ = (
         "current_limit_raw",
