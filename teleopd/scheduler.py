@@ -69,6 +69,7 @@ class _TaskState:
         window: int,
         phase_ref: PhaseRef | None,
         max_slew: float,
+        offset_s: float,
     ) -> None:
         self.name = name
         self.rate_hz = rate_hz
@@ -76,7 +77,8 @@ class _TaskState:
         self.priority = priority
         self.phase_ref = phase_ref
         self.max_slew = max_slew
-        self.offset_s = 0.0
+        self.offset_s = offset_s
+        """The deadline grid's offset from the common start [s]: ``phase_s``, then moved by the phase lock."""
         self.phase_error_s: float | None = None
         # Plain lists (a store costs a fraction of a numpy item store); numpy at statistics() time.
         self.lateness = [0.0] * window
@@ -120,9 +122,9 @@ class Scheduler:
             raise ValueError(f"task {name!r}: max_slew {max_slew} is not in (0, 0.5)")
         if not 0.0 <= phase_s < 1.0 / rate_hz:
             raise ValueError(f"task {name!r}: phase_s {phase_s} is not in [0, one period)")
-        task = _TaskState(name, rate_hz, tick, priority, self._window, phase_ref, max_slew)
-        task.offset_s = phase_s
-        self._tasks.append(task)
+        self._tasks.append(
+            _TaskState(name, rate_hz, tick, priority, self._window, phase_ref, max_slew, phase_s)
+        )
 
     def start(self, tg: asyncio.TaskGroup) -> list[asyncio.Task[None]]:
         """Start every task in ``tg``; all share one start time so their deadlines line up."""

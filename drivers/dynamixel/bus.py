@@ -498,11 +498,12 @@ class DynamixelBus:
         self._write_posted = False
         self._read_job: _ReadJob | None = None
         self._port_lock = threading.Lock()
-        self._exchange: _Exchange | None = None
-        self._drain_before_exchange = True
-        """A direct read exchange started behind the last goal write (``read_ahead``), not yet consumed."""
         """Held by whoever uses the port: the worker for each job and its upkeep, the loop for a direct
         cycle. Every piece of bus state below is changed only by the holder."""
+        self._exchange: _Exchange | None = None
+        """A direct read exchange started behind the last goal write (``read_ahead``), not yet consumed."""
+        self._drain_before_exchange = True
+        """The last exchange or worker cycle may have left a late reply on the port: drain it first."""
         self._direct = settings.hot_cycle == "loop"
         self._direct_read_packet = {
             fast: wire.sync_read_packet(self._ids, cur.address, HOT_BLOCK.size, fast)
