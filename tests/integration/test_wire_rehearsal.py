@@ -19,6 +19,13 @@ DURATION_S = 24
 """Daemon seconds: the plug comes out ~16 s after the daemon's first setpoint (the world's person waits
 for it), recovery lasts T_e = 5 s."""
 
+HAPTIC_HZ = 250
+"""The daemon's haptic rate here (the config's is 500 Hz). The emulators (one Python process with the
+world) and the daemon share CI's two cores; when that host runs slow (2026-12-17: its CPU at about half
+speed) the daemon at 500 Hz saturates a core, the haptic loop fell to 150-300 Hz and one run in four lost
+the mission; at 250 Hz four of four runs flew it with every device `ok`. The haptic loop at 500 Hz over
+the wire is measured by bench/haptic_loop.py (issue 4), not asserted in a test."""
+
 
 def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
@@ -44,6 +51,7 @@ def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) 
             [
                 *(sys.executable, "-m", "teleopd", "run", *command[2:]),
                 *("--set", f"service.control_socket={tmp_path / 'ctl.sock'}"),
+                *("--set", f"rates.haptic_hz={HAPTIC_HZ}"),
                 *("--out", str(out), "--duration", str(DURATION_S)),
             ],
             capture_output=True,
