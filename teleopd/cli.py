@@ -179,13 +179,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--truth-hz", type=float, default=50.0, help="rate of --truth-out [Hz] (default 50)")
     p.add_argument(
-        "--servo-reply-window-s",
-        default=None,
-        metavar="S|config",
-        help="reply windows the printed command gives the Dynamixel driver (default 0.012: an emulator "
-        "answers later than a servo; 'config': the config's flight windows)",
-    )
-    p.add_argument(
         "--ephemeral-ports",
         action="store_true",
         help="NatNet on free ports instead of Motive's 1510/1511 (several rehearsals on one machine)",
@@ -559,22 +552,6 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         if d not in ("haptic_bus", "arm_bus", "autopilot", "mocap"):
             raise _UsageError(f"unknown device {d!r}; expected haptic_bus, arm_bus, autopilot or mocap")
 
-    bus_options: dict[str, Any] = {}
-    window = args.servo_reply_window_s
-    if window == "config":
-        bus_options["reply_window_s"] = None
-    elif window is not None:
-        try:
-            seconds = float(window)
-        except ValueError:
-            seconds = math.nan
-        if not (math.isfinite(seconds) and 0.0 < seconds <= 1.0):
-            raise _UsageError(
-                f"--servo-reply-window-s: found {window!r}, "
-                "expected seconds in (0, 1], e.g. 0.012, or 'config'"
-            )
-        bus_options["reply_window_s"] = seconds
-
     def ready(overrides: dict[str, str]) -> None:
         sets = " ".join(f"--set {k}={v}" for k, v in overrides.items())
         print(f"emulating {', '.join(devices)}; point teleopd at them with:", flush=True)
@@ -587,8 +564,6 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         overrides=list(args.overrides),
         seed=args.seed,
         options={
-            "haptic_bus": dict(bus_options),
-            "arm_bus": dict(bus_options),
             "autopilot": {"start_mode": args.autopilot_start_mode},
             "mocap": {
                 "natnet_version": args.natnet_version,

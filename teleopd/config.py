@@ -284,6 +284,7 @@ SCHEMA = Section(
                     }
                 ),
                 "goal_rate_max_rad_s": number(positive=True),
+                "homing_tolerance_rad": number(positive=True),
             }
         ),
         "mocap_filter": Section(

@@ -332,6 +332,9 @@ class HapticParams:
     """Body axis i is driven by haptic axis axis_map[i] (the teleop map's, used backwards here)."""
     axis_sign: FloatArray
     safety: SafetyParams
+    homing_tolerance_rad: float
+    """Homing (a calibrated home pose away from the start pose) ends when every arm joint is within this
+    of theta_H,0 [rad] (config ``haptic.homing_tolerance_rad``)."""
 
 
 @fast_frozen_init
@@ -367,6 +370,9 @@ class HapticOutputs:
     tau_ext_hat_nm: FloatArray
     valid: bool
     clamped: bool
+    homing: bool = False
+    """The device is being driven to its home pose theta_H,0 (see :class:`HapticCore`): ``p_h_m`` is its
+    true displacement but must not command the UAM yet."""
 
 
 def body_to_haptic(f_body: FloatArray, axis_map: tuple[int, int, int], axis_sign: FloatArray) -> FloatArray:
@@ -388,6 +394,14 @@ class HapticCore:
     The tick calls the laws' plain-float forms (the same arithmetic as the array functions, which wrap
     them) on state kept as floats; a held step (a non-finite value) and non-diagonal gains go through
     the array functions themselves.
+
+    Home pose: ``theta0_rad`` is theta_H,0, the pose p_H is measured from and recovery returns to.
+    Without a calibration it is the pose at start-up (the paper's). With a calibrated home pose the
+    device may start elsewhere (``start_rad``): then the core first *homes* it, driving the goals to
+    theta_H,0 by the recovery law (18) with the gripper held, its outputs marked ``homing`` (the
+    caller must not command the UAM from that p_H), until every arm joint is within
+    ``params.homing_tolerance_rad``; then nominal starts from where the device is, as after a
+    recovery (item 15). A phase transition ends homing too (recovery drives to theta_H,0 itself).
     """
 
     def __init__(
@@ -397,6 +411,7 @@ class HapticCore:
         theta0_rad: FloatArray,
         theta_dot0_rad_s: FloatArray,
         gripper0_rad: float,
+        start_rad: FloatArray | None = None,
     ) -> None:
         self.model = model
         self.params = params
@@ -405,21 +420,27 @@ class HapticCore:
         self.gripper0_rad = float(gripper0_rad)
         self.tip0_m = model.tip_position(self.theta0_rad)
         self._tip0_x, self._tip0_y, self._tip0_z = float_list(self.tip0_m)
-        m0, _, _ = model.dynamics(self.theta0_rad, np.asarray(theta_dot0_rad_s, dtype=np.float64))
+        start = self.theta0_rad if start_rad is None else np.array(start_rad, dtype=np.float64)
+        if start.shape != (4,) or not np.all(np.isfinite(start)):
+            raise ValueError(f"HapticCore start_rad: found {start_rad!r}, expected 4 finite joint angles")
+        self.homing = bool(np.max(np.abs(start - self.theta0_rad)) > params.homing_tolerance_rad)
+        """True while the device is driven to theta_H,0 (see the class docstring)."""
+        m0, _, _ = model.dynamics(start, np.asarray(theta_dot0_rad_s, dtype=np.float64))
         obs = torque_observer_init(m0, np.asarray(theta_dot0_rad_s, dtype=np.float64))
         # Eq. (13)'s state as floats: integral, momentum0, tau_hat, previous known rate (None at first).
         self._obs_integral: list[float] | tuple[float, ...] = obs.integral_nm_s.tolist()
         self._obs_momentum0: list[float] = obs.momentum0.tolist()
         self._obs_tau_hat: list[float] | tuple[float, ...] = obs.tau_hat_nm.tolist()
         self._obs_prev: list[float] | tuple[float, ...] | None = None
-        # Eq. (12)/(18)'s state: theta_H,d and its rate; Eq. (15)'s: theta_g,d and its rate.
-        self._adm_d: list[float] | tuple[float, ...] = self.theta0_rad.tolist()
+        # Eq. (12)/(18)'s state: theta_H,d and its rate; Eq. (15)'s: theta_g,d and its rate. They start
+        # at the start pose, so no goal jumps (homing then moves them at the recovery law's pace).
+        self._adm_d: list[float] | tuple[float, ...] = start.tolist()
         self._adm_w: list[float] | tuple[float, ...] = [0.0, 0.0, 0.0, 0.0]
         self._grip: tuple[float, float] = (self.gripper0_rad, 0.0)
         self._epoch = 0
         self._phase = Phase.NOMINAL
-        self._goal = self.theta0_rad.copy()
-        self._goal_l: list[float] | tuple[float, ...] = self.theta0_rad.tolist()
+        self._goal = start.copy()
+        self._goal_l: list[float] | tuple[float, ...] = start.tolist()
         self._grip_goal = self.gripper0_rad
         self._tau_hat = np.zeros(4)
         self._p_h = np.zeros(3)
@@ -444,7 +465,9 @@ class HapticCore:
             valid = _finite_lists(th, td, tau) and math.isfinite(x.gripper_rad)
         if not valid:
             # Hold the last goals: the servos keep the device where it is.
-            return HapticOutputs(x.t_s, self._goal, self._grip_goal, self._p_h, self._tau_hat, False, False)
+            return HapticOutputs(
+                x.t_s, self._goal, self._grip_goal, self._p_h, self._tau_hat, False, False, self.homing
+            )
         if x.phase_epoch != self._epoch:
             self._on_transition(x)
         mass, cor, grav, tip, jac = self.model.tick_terms(x.theta_rad, x.theta_dot_rad_s)
@@ -467,7 +490,14 @@ class HapticCore:
         t0, t1, t2 = tip  # p_H = tip - tip0 in plain floats (cheaper than a ufunc on a 3-vector)
         self._p_h = np.array((t0 - self._tip0_x, t1 - self._tip0_y, t2 - self._tip0_z))
         timed = 0.0 <= dt_s < math.inf
-        if self._phase is Phase.RECOVERY:
+        homing = self.homing
+        tol = p.homing_tolerance_rad
+        if homing and max(abs(a - b) for a, b in zip(th, self._theta0_l, strict=True)) <= tol:
+            # Home: nominal starts from where the device is, as after a recovery (item 15).
+            self.homing = homing = False
+            self._adm_d = list(th)
+            self._adm_w = [0.0, 0.0, 0.0, 0.0]
+        if homing or self._phase is Phase.RECOVERY:
             adm = None
             if p.recovery._diagonal and timed:
                 adm = haptic_recovery_step_diagonal_floats(self._adm_d, th, self._theta0_l, p.recovery, dt_s)
@@ -521,7 +551,7 @@ class HapticCore:
         self._goal_l = (g0, g1, g2, g3)
         self._goal = goal = np.array(self._goal_l)
         self._grip_goal = grip_goal
-        return HapticOutputs(x.t_s, goal, grip_goal, self._p_h, self._tau_hat, True, clamped)
+        return HapticOutputs(x.t_s, goal, grip_goal, self._p_h, self._tau_hat, True, clamped, homing)
 
     def _admittance_state(self) -> AdmittanceState:
         """The admittance state as the array laws take it (for their rare paths)."""
@@ -532,6 +562,7 @@ class HapticCore:
     def _on_transition(self, x: HapticInputs) -> None:
         self._epoch = x.phase_epoch
         self._phase = x.phase
+        self.homing = False
         if x.phase is Phase.RECOVERY:
             # Hold the gripper at theta_g(t_e) so the UAM keeps holding the object (item 14).
             self._grip = (float(x.gripper_rad), 0.0)

@@ -178,6 +178,8 @@ class Daemon:
         """When the newest valid pose reached the daemon (its clock): the control task's phase reference
         with rates.control_sync mocap."""
         self._haptic_core: HapticCore | None = None
+        self._homing_since_s: float | None = None
+        """Since when the haptic device is being driven to its calibrated home pose (None: not homing)."""
         self._control_core: ControlCore | None = None
         self._latch = HealthLatch(["haptic_bus", "arm_bus", "autopilot", "mocap"])
         self._yaw_cmd_rad: float | None = None
@@ -230,6 +232,7 @@ class Daemon:
             "uptime_s": None if self._started_s is None else now - self._started_s,
             "mode": self._mode.value,
             "phase": (out.phase.value if out is not None else Phase.NOMINAL.value),
+            "haptic_homing": self._homing_since_s is not None,
             "armed": ap.armed,
             "autopilot_mode": ap.mode,
             "autopilot_connected": ap.connected,
@@ -403,7 +406,7 @@ class Daemon:
         if self._haptic_core is None:
             if not fresh:
                 return
-            self._haptic_core = HapticCore(p.model, p.haptic, theta, vel[:4], gripper_rad)
+            self._haptic_core = self._start_haptic_core(now, theta, vel[:4], gripper_rad)
         box = self._control_box
         fb_fresh = box.stamp_s is not None and is_fresh(box.stamp_s, now, 4.0 / p.control_hz)
         out = self._haptic_core.step(
@@ -427,7 +430,14 @@ class Daemon:
         goals[4] = out.gripper_d_rad
         await self.dev.haptic_bus.write_goals(goals)
         if out.valid:
-            self._haptic_box = _HapticMailbox(r.stamp_s, out.p_h_m, gripper_rad)
+            if out.homing:
+                # Driven home: the UAM hovers (p_H = 0 commands no velocity) until the device is there.
+                self._haptic_box = _HapticMailbox(r.stamp_s, np.zeros(3), gripper_rad)
+            else:
+                self._haptic_box = _HapticMailbox(r.stamp_s, out.p_h_m, gripper_rad)
+                if self._homing_since_s is not None:
+                    _log.info("haptic_homed", took_s=round(now - self._homing_since_s, 3))
+                    self._homing_since_s = None
         self.rec.offer_nowait(
             "/haptic/state",
             now,
@@ -439,8 +449,31 @@ class Daemon:
                 "tau_ext_hat_nm": out.tau_ext_hat_nm,
                 "gripper_rad": gripper_rad,
                 "gripper_d_rad": float(out.gripper_d_rad),
+                "homing": out.homing,
             },
         )
+
+    def _start_haptic_core(
+        self, now: float, theta: FloatArray, theta_dot: FloatArray, gripper_rad: float
+    ) -> HapticCore:
+        """The haptic core from the first fresh reading. theta_H,0 is the bus's calibrated home pose if it
+        has one (the device is then driven there first: :class:`HapticCore`), else this pose."""
+        p = self.p
+        home = self.dev.haptic_bus.home_rad
+        if home is None:
+            return HapticCore(p.model, p.haptic, theta, theta_dot, gripper_rad)
+        core = HapticCore(p.model, p.haptic, np.array(home[:4]), theta_dot, gripper_rad, start_rad=theta)
+        if core.homing:
+            self._homing_since_s = now
+            _log.warning(
+                "haptic_homing",
+                device="haptic_bus",
+                home_rad=[round(float(x), 4) for x in home[:4]],
+                start_rad=[round(float(x), 4) for x in theta],
+                tolerance_rad=p.haptic.homing_tolerance_rad,
+                hint="the device is driven to its calibrated home pose; the UAM hovers until it is there",
+            )
+        return core
 
     async def _tick_control(self, deadline_s: float) -> None:
         dt = 1.0 / self.p.control_hz
@@ -622,7 +655,12 @@ class Daemon:
         error = stats.get("error") if stats else None
         if error and not self._recorder_error_reported:
             self._recorder_error_reported = True
-            _log.error("recording_error", error=error, hint="free disk space; the control loops go on")
+            _log.error(
+                "recording_error",
+                error=error,
+                setpoints_sent=self.setpoints_sent,
+                hint="free disk space; the control loops go on",
+            )
 
     def summary(self) -> dict[str, Any]:
         return {

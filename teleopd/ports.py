@@ -53,6 +53,10 @@ class ServoBus(Protocol):
     async def set_torque(self, enabled: bool) -> None:
         """Torque on or off for every servo of the bus (off is the haptic safe state)."""
 
+    @property
+    def home_rad(self) -> tuple[float, ...] | None:
+        """The calibrated home pose [rad, joint order], or None: the pose at start-up is home."""
+
     def health(self) -> DeviceHealth: ...
 
     async def close(self) -> None:

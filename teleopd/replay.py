@@ -8,7 +8,8 @@ the recorded topics:
   (the first tick applies the nominal weight, as the core does), so with the measured attitude
   the applied thrust vector u_c of eq. (10);
 * ``/haptic/state.p_H_m``: the newest haptic sample at or before the tick (the haptic task runs
-  first at equal deadlines), giving the operator's velocity command (5).
+  first at equal deadlines), giving the operator's velocity command (5); zero while that sample
+  says ``homing`` (the device driven to its calibrated home pose commands nothing).
 
 They go through the same laws in the same order as :class:`teleopd.core.ControlCore` - the two
 force observers (10), the detector (16), the teleop map (5) and the phase machine - with the
@@ -152,7 +153,10 @@ def replay(run: Run, overrides: Sequence[str] = ()) -> ReplayResult:
         euler = _vec(st, "euler_rad", "/uam/state")
         while h + 1 < len(haptic) and float(haptic[h + 1]["t"]) <= t:
             h += 1
-        p_h = _vec(haptic[h], "p_H_m", "/haptic/state") if h >= 0 else np.zeros(3)
+        if h >= 0 and not haptic[h].get("homing", False):
+            p_h = _vec(haptic[h], "p_H_m", "/haptic/state")
+        else:  # before the first sample, or while the device was driven home: no command
+            p_h = np.zeros(3)
         # Same order as ControlCore.step.
         u_c = applied_thrust_vector(thrust_n, euler)
         obs_c, f_c = force_observer_step(obs_c, v, u_c, c.observer_control, dt)

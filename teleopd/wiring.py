@@ -167,6 +167,7 @@ def build_params(raw: RawConfig) -> RuntimeParams:
         axis_map=teleop["axis_map"],
         axis_sign=teleop["axis_sign"],
         safety=safety,
+        homing_tolerance_rad=hap["homing_tolerance_rad"],
     )
     rates = v["rates"]
     return RuntimeParams(

@@ -40,7 +40,11 @@ the bus is ``fault`` and the safe state applies once (``fault_action``: ``torque
 haptic device, ``hold`` keeps the arm on its last goal; no goals are sent in fault). A servo that answers
 again is restored (torque back on at goal = present if it lost it, its rate limit restarted from its
 present position); when every servo answers the bus leaves ``fault`` (``resume_after_fault``). A port
-error marks every servo stale and the port is reopened every ``retry_period_s``.
+error marks every servo stale and the port is reopened every ``retry_period_s``. A group read that
+no servo answers at all (not one byte: the whole reply late, or the bus down) blames none: the reading
+is invalid, the bus ``degraded``, the group is read again next cycle (``silent_cycles``), and a bus
+that stays silent reaches ``fault`` by its readings' age (blaming all would probe them one at a time,
+five probes taking longer than ``fault_after_s``).
 
 Stop (:meth:`DynamixelBus.close`): the stop state (``stop_torque``: haptic ``off``, arm ``hold``), then
 the port is closed and the worker ends; idempotent.
@@ -153,6 +157,8 @@ class DynamixelBusStatistics:
     sync_reads: int = 0
     fast_read_fallbacks: int = 0
     incomplete_cycles: int = 0
+    silent_cycles: int = 0
+    """Group reads with no reply from any servo (no servo is blamed; the group is retried)."""
     read_wait_timeouts: int = 0
     goals_written: int = 0
     goals_held: int = 0
@@ -526,6 +532,7 @@ class DynamixelBus:
         self._port_failed = False
         self._next_reopen_s = 0.0
         self._last_cycle_complete = True
+        self._last_cycle_silent = False
         self.firmware_versions: dict[int, int] = {}
         """Firmware Version per servo id, read at start-up."""
 
@@ -1028,6 +1035,7 @@ class DynamixelBus:
         stats.cycles += 1
         complete = False
         stamp = t0
+        self._last_cycle_silent = False
         if active:
             if fast:
                 stats.fast_sync_reads += 1
@@ -1038,6 +1046,17 @@ class DynamixelBus:
             else:
                 stats.sync_reads += 1
             stamp = 0.5 * (t0 + t1)
+            silent = (
+                statuses is not None and len(active) > 1 and all(st.failure == "timeout" for st in statuses)
+            )
+            if silent:
+                self._last_cycle_silent = True
+                # Not one byte from any servo: the whole reply is missing (late, or the bus is down), which
+                # blames no servo in particular. Taking every servo out of the group would make each wait
+                # its turn for a lone probe - five probes outlast fault_after_s. The next cycle retries
+                # the group; a bus that stays silent goes to fault by the readings' age.
+                stats.silent_cycles += 1
+                statuses = None
             if statuses is not None:
                 all_answered = True
                 unpack = HOT_BLOCK.unpack
@@ -1263,7 +1282,10 @@ class DynamixelBus:
                 extra = f" ({', '.join(s.hw_errors)})" if s.hw_errors and "hardware" in s.fault else ""
                 parts.append(f"{s.label}: {s.fault}{extra}, last good reading {age:.3f} s ago")
         if not parts and not self._last_cycle_complete:
-            parts.append("the last read was incomplete (retrying with SYNC READ)")
+            if self._last_cycle_silent:
+                parts.append("no servo answered the last read (retrying the group)")
+            else:
+                parts.append("the last read was incomplete (retrying with SYNC READ)")
         if self._safe_state:
             parts.append(f"safe state: {st.fault_action}" + ("" if st.resume_after_fault else " (latched)"))
         self._health = DeviceHealth(state, f"{self.name} on {st.port}: " + "; ".join(parts))

@@ -163,13 +163,10 @@ class DynamixelBusEmulator:
         fast_read: bool = True,
         check_baud: bool = False,
         preset: Mapping[str, int | list[int]] | None = None,
-        reply_window_s: float | None = None,
     ) -> None:
         """``preset``: control-table items (by name) set at :meth:`start`, one value or one per servo, as
         an earlier run left the servos, e.g. ``{"Operating Mode": 5, "Torque Enable": 1}`` (a haptic device
-        held by its servos from the start rather than falling onto its stops at power-on).
-        ``reply_window_s``: the driver's reply windows that :meth:`config_overrides` sets for this
-        emulator (see :data:`EMULATED_REPLY_WINDOW_S`); None: the config's own."""
+        held by its servos from the start rather than falling onto its stops at power-on)."""
         if not servos:
             raise ValueError("servos: found none, expected at least one (id, model_name)")
         for sid, model in servos:
@@ -197,7 +194,6 @@ class DynamixelBusEmulator:
         self._fast_read = fast_read
         self._check_baud = check_baud
         self._preset: dict[str, int | list[int]] = dict(preset or {})
-        self._reply_window_s = reply_window_s
         self._port_baud_cache: int | None = None
         self._baud_stale = True
         self._parser = PacketParser(PARTIAL_PACKET_TIMEOUT_S)
@@ -305,15 +301,8 @@ class DynamixelBusEmulator:
         return bytearray(targets[0].table)
 
     def config_overrides(self) -> dict[str, str]:
-        """The ``--set`` values that put :attr:`device` on this emulator: driver and port, and with a
-        ``reply_window_s`` the driver's three reply windows (hot-loop reply, lone-servo probe, read wait)."""
-        key = f"devices.{self.device}"
-        out = {f"{key}.driver": "dynamixel", f"{key}.port": self._path}
-        if self._reply_window_s is not None:
-            window = repr(self._reply_window_s)
-            for name in ("reply_timeout_s", "retry_timeout_s", "read_wait_timeout_s"):
-                out[f"{key}.{name}"] = window
-        return out
+        """The ``--set`` values that put :attr:`device` on this emulator (driver and port)."""
+        return {f"devices.{self.device}.driver": "dynamixel", f"devices.{self.device}.port": self._path}
 
     # ---- extras for tests and tools -----------------------------------------------------------------
 
@@ -780,24 +769,9 @@ _DEFAULT_BUSES: dict[str, tuple[tuple[int, str], ...]] = {
 """The hardware of issue 4: haptic ids 1-4 (joints) and 5 (gripper), all XM430-W350; UAM arm id 1
 XM540-W270, ids 2 and 3 XM430-W350. Plant order = this order = the world's joint order."""
 
-EMULATED_REPLY_WINDOW_S = 0.012
-"""Reply windows [s] that :func:`create_emulator`'s emulators hand the driver (``reply_timeout_s``,
-``retry_timeout_s``, ``read_wait_timeout_s``; the flight config keeps 4 / 2 / 6 ms for a U2D2).
-An emulator answers from a Python process that also runs the simulated world and the other
-emulators, so its replies come later than a servo's, and later still on a loaded host. Measured in
-``teleopd emulate`` + ``teleopd run`` on the project's 2-core machine while its CPU ran at about half
-its usual speed (2026-12-17, one run each): request -> reply taken p50 1.7-2.1 ms, p90 3.8-4.2 ms,
-p99 6.6-6.7 ms, max 12-13 ms; with the flight windows ~1.6 % of the exchanges timed out, each timeout
-took servos out of the group read, their lone probes (2 ms) timed out too, and after 0.2 s the bus
-went into fault (torque off: the haptic device fell) - 22 of 24 s in fault, the mission never flew.
-With 12 ms windows in two runs: both buses `ok` in 22-24 of 24 diagnostics seconds, the haptic loop
-at ~270-290 Hz, and the whole mission flew. Override with the ``reply_window_s`` option (null: keep
-the config's windows, to rehearse the flight timing)."""
-
 _OPTION_KEYS = frozenset(
     {
         "preset",
-        "reply_window_s",
         "ids",
         "models",
         "baud_rate",
@@ -817,8 +791,7 @@ def create_emulator(
 
     ``options`` (all optional): ``ids`` (list of ints, in the world's joint order), ``models`` (one model
     name or a list, one per id), ``baud_rate`` [bit/s], ``firmware_version``, ``return_delay_raw``,
-    ``reboot_time_s``, ``fast_read``, ``check_baud`` (see :class:`DynamixelBusEmulator`), ``reply_window_s``
-    (default :data:`EMULATED_REPLY_WINDOW_S`; null: the config's windows). Raises
+    ``reboot_time_s``, ``fast_read``, ``check_baud`` (see :class:`DynamixelBusEmulator`). Raises
     ConfigError naming ``emulators.<device>.<option>`` for a bad option. Call :meth:`start` on the loop.
     """
     problems: list[str] = []
@@ -852,11 +825,6 @@ def create_emulator(
         problems.append(
             f"{key}.preset: found {preset!r}, expected a mapping of register name -> value (or one per servo)"
         )
-    window = options.get("reply_window_s", EMULATED_REPLY_WINDOW_S)
-    if window is not None and not (
-        isinstance(window, (int, float)) and not isinstance(window, bool) and 0.0 < window <= 1.0
-    ):
-        problems.append(f"{key}.reply_window_s: found {window!r}, expected seconds in (0, 1] or null")
     if problems:
         raise ConfigError(problems)
     specs: list[ModelSpec] = [MODELS[m] for m in models]
@@ -874,5 +842,4 @@ def create_emulator(
         fast_read=bool(options.get("fast_read", True)),
         check_baud=bool(options.get("check_baud", False)),
         preset=preset,
-        reply_window_s=None if window is None else float(window),
     )

@@ -54,7 +54,9 @@ class _SimDevice:
 
 
 class SimHapticBus(_SimDevice):
-    """The haptic arm's 5 servos (j1..j4, gripper) on the simulated world."""
+    """The haptic arm's 5 servos (j1..j4, gripper) on the simulated world (home: the start-up pose)."""
+
+    home_rad: tuple[float, ...] | None = None
 
     def __init__(self, world: Any, clock: Clock) -> None:
         super().__init__("haptic_bus", world, clock)
@@ -81,6 +83,8 @@ class SimHapticBus(_SimDevice):
 
 class SimArmBus(_SimDevice):
     """The UAM arm's 3 servos (2 joints + gripper) on the simulated world."""
+
+    home_rad: tuple[float, ...] | None = None
 
     def __init__(self, world: Any, clock: Clock) -> None:
         super().__init__("arm_bus", world, clock)

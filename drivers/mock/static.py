@@ -25,10 +25,20 @@ from teleopd.types import FloatArray
 
 
 class StaticServoBus:
-    def __init__(self, name: str, clock: Clock, home_rad: FloatArray) -> None:
+    """Servos at ``start_rad`` that go wherever their goals say; ``calibrated_home_rad``: the home pose
+    a calibration would report (:attr:`home_rad`; default None: the start pose is home)."""
+
+    def __init__(
+        self,
+        name: str,
+        clock: Clock,
+        start_rad: FloatArray,
+        calibrated_home_rad: tuple[float, ...] | None = None,
+    ) -> None:
         self.name = name
         self._clock = clock
-        self._pos = np.array(home_rad, dtype=np.float64)
+        self._pos = np.array(start_rad, dtype=np.float64)
+        self.home_rad = calibrated_home_rad
         self._torque = False
         self._open = False
         self.goals_written = 0

@@ -162,6 +162,9 @@ TOPIC_SCHEMAS: dict[str, JsonSchema] = {
             "tau_ext_hat_nm": vector(4, "operator torque estimate, Eq. (13) [N m]"),
             "gripper_rad": number("haptic gripper angle [rad]"),
             "gripper_d_rad": number("haptic gripper goal, Eq. (15) [rad]"),
+            "homing": boolean(
+                "driven to its calibrated home pose: p_H commands no UAM velocity yet (Eq. (18) goals)"
+            ),
         },
     ),
     "/sim/truth": topic(

@@ -70,37 +70,3 @@ def test_emulate_refuses_a_non_positive_truth_rate(tmp_path: Path) -> None:
     )
     assert result.returncode == 2
     assert "--truth-hz" in result.stderr and "expected a rate > 0" in result.stderr
-
-
-@pytest.mark.parametrize("window", ["0", "nan", "fast", "5"])
-def test_emulate_refuses_a_bad_servo_reply_window(window: str) -> None:
-    result = subprocess.run(
-        [sys.executable, "-m", "teleopd", "emulate", "arm_bus", "--servo-reply-window-s", window],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert result.returncode == 2
-    assert "--servo-reply-window-s" in result.stderr and "expected seconds in (0, 1]" in result.stderr
-
-
-def test_emulate_prints_the_servo_reply_windows_it_was_given() -> None:
-    # Given `teleopd emulate arm_bus` with a reply window (or 'config'), then its printed run command sets
-    # that window on the driver (or none, keeping the flight config's).
-    for flag, expected in (("0.02", "0.02"), ("config", None)):
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "teleopd", "emulate", "arm_bus", "--servo-reply-window-s", flag],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-        )
-        try:
-            assert proc.stdout is not None
-            proc.stdout.readline()
-            sets = dict(a.split("=", 1) for a in proc.stdout.readline().split()[2:] if a != "--set")
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=20)
-        assert sets.get("devices.arm_bus.reply_timeout_s") == expected
-        assert sets.get("devices.arm_bus.read_wait_timeout_s") == expected
-        assert sets["devices.arm_bus.driver"] == "dynamixel"

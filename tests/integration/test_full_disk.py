@@ -37,7 +37,11 @@ def test_a_full_disk_mid_run_is_reported_and_the_loops_fly_on_to_the_end(tmp_pat
     error = next(e for e in events if e["event"] == "recording_error")
     stopped = next(e for e in events if e["event"] == "stopped")
     assert error["timestamp"] < stopped["timestamp"]
-    assert stopped["ran_s"] >= 6.0 and stopped["setpoints_sent"] > 0.9 * 6 * 250
+    assert stopped["ran_s"] >= 6.0
+    # and the control loop went on sending setpoints after the failure: at least a second's worth more
+    # (a rate is not asserted here: a loaded CI host runs the 250 Hz loop slower)
+    assert error["setpoints_sent"] < 3 * 250, "the disk filled early in the run"
+    assert stopped["setpoints_sent"] > error["setpoints_sent"] + 250
     assert "File too large" in stopped["recording_error"]
     assert run.returncode == 3
     assert "the writer failed" in run.stderr and "File too large" in run.stderr

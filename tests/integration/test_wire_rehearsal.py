@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import yaml
@@ -19,15 +20,16 @@ DURATION_S = 24
 """Daemon seconds: the plug comes out ~16 s after the daemon's first setpoint (the world's person waits
 for it), recovery lasts T_e = 5 s."""
 
-HAPTIC_HZ = 250
-"""The daemon's haptic rate here (the config's is 500 Hz). The emulators (one Python process with the
-world) and the daemon share CI's two cores; when that host runs slow (2026-12-17: its CPU at about half
-speed) the daemon at 500 Hz saturates a core, the haptic loop fell to 150-300 Hz and one run in four lost
-the mission; at 250 Hz four of four runs flew it with every device `ok`. The haptic loop at 500 Hz over
-the wire is measured by bench/haptic_loop.py (issue 4), not asserted in a test."""
+KEPT_UP = 0.9
+"""The host kept real time when the daemon's control task ran at >= this fraction of its rate (median
+of its 1 s diagnostics). A rehearsal that fails on a host that did not keep up is tried once more (a
+shared CI machine with a busy neighbour); one that fails on a host that kept up fails at once, and a
+second failure fails whatever the host did."""
 
 
-def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) -> None:
+def rehearse(tmp_path: Path) -> None:
+    """One rehearsal in ``tmp_path``: ``teleopd emulate`` and ``teleopd run`` pointed at it, then the
+    assertions on the daemon's recording and the emulators' truth."""
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
     emulate = subprocess.Popen(
         [
@@ -51,7 +53,6 @@ def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) 
             [
                 *(sys.executable, "-m", "teleopd", "run", *command[2:]),
                 *("--set", f"service.control_socket={tmp_path / 'ctl.sock'}"),
-                *("--set", f"rates.haptic_hz={HAPTIC_HZ}"),
                 *("--out", str(out), "--duration", str(DURATION_S)),
             ],
             capture_output=True,
@@ -98,3 +99,33 @@ def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) 
     for name in ("haptic_bus", "arm_bus"):
         states = [h[name]["state"] for h in health]
         assert "ok" in states and "lost" not in states, name
+
+
+def host_kept_up(tmp_path: Path) -> tuple[bool, str]:
+    """Whether the daemon's control task kept its rate in the rehearsal of ``tmp_path``, and its rate."""
+    try:
+        recording = read_run(tmp_path / "wire.mcap")
+        timing = recording.messages["/diagnostics/timing"][2:]  # (the first seconds: start-up)
+        config = yaml.safe_load(recording.metadata["teleopd"]["config_yaml"])
+    except Exception as exc:  # no recording at all: the run itself failed, not the host
+        return True, f"no recording to judge the host by ({exc!r})"
+    target = float(config["rates"]["control_hz"])
+    rates = sorted(m["tasks"]["control"]["rate_hz"] for m in timing)
+    median = rates[len(rates) // 2] if rates else 0.0
+    return median >= KEPT_UP * target, f"control task at {median:.0f} of {target:.0f} Hz (median)"
+
+
+def test_the_plug_pull_mission_flies_over_the_four_real_drivers(tmp_path: Path) -> None:
+    first = tmp_path / "first"
+    first.mkdir()
+    try:
+        rehearse(first)
+        return
+    except AssertionError as exc:
+        kept_up, how = host_kept_up(first)
+        if kept_up:
+            raise
+        warnings.warn(f"wire rehearsal retried: the host did not keep real time ({how}): {exc}", stacklevel=1)
+    second = tmp_path / "second"
+    second.mkdir()
+    rehearse(second)

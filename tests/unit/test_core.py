@@ -159,3 +159,68 @@ def test_yaw_command_is_rate_limited(params: RuntimeParams) -> None:
         out = core.step(ControlInputs(t_s=k * DT_C, yaw_cmd_rad=1.0, **base), DT_C)  # type: ignore[arg-type]
     assert out is not None
     assert out.yaw_d_rad == pytest.approx(params.control.yaw_rate_max_rad_s * 1.0, rel=1e-6)
+
+
+# --- homing: a calibrated home pose away from the start pose ---------------------------------------
+START = np.array([0.2, -0.15, 0.1, 0.05])
+"""Where the device is when the daemon starts (rad), away from the calibrated home (zeros)."""
+
+
+def test_a_device_away_from_its_calibrated_home_is_driven_home_first(params: RuntimeParams) -> None:
+    home = np.zeros(4)
+    core = HapticCore(params.model, params.haptic, home, np.zeros(4), 0.0, start_rad=START)
+    assert core.homing
+    # Given the device at START and ideal servos, when the core ticks, then its first goal is at the
+    # start pose plus one recovery-law step (no jump toward home),
+    first = core.step(hin(0.0, START, Phase.NOMINAL, 0, gripper=0.0), DT_H)
+    assert first.homing and first.valid
+    k_rec = np.diag(params.haptic.recovery.k_recovery)
+    np.testing.assert_allclose(first.theta_d_rad, START - k_rec * START * DT_H, rtol=1e-9, atol=1e-12)
+    # and its p_H is the true displacement from home (the caller must not command the UAM with it)
+    assert np.linalg.norm(first.p_h_m) > 0.01
+    # and homing ends once every joint is within the tolerance; it then stays off
+    tol = params.haptic.homing_tolerance_rad
+    theta, t, ticks = first.theta_d_rad, DT_H, 1
+    out = first
+    while out.homing and ticks < 5000:
+        out = core.step(hin(t, theta, Phase.NOMINAL, 0, gripper=0.0), DT_H)
+        theta, t, ticks = out.theta_d_rad, t + DT_H, ticks + 1
+    assert not out.homing, "homing never ended"
+    slowest = float(np.min(np.diag(params.haptic.recovery.k_recovery)))
+    assert ticks * DT_H < 1.5 * np.log(np.max(np.abs(START)) / tol) / slowest + 0.1
+    assert np.max(np.abs(theta - home)) <= tol + 0.01
+    assert not core.homing
+    # then nominal starts from where the device is: its displacement is that small remainder
+    assert np.linalg.norm(out.p_h_m) < 0.01
+    later, _, _ = drive(core, theta, Phase.NOMINAL, 0, 10, t)
+    assert not later.homing
+
+
+def test_a_device_already_at_its_calibrated_home_is_not_homed(params: RuntimeParams) -> None:
+    near = np.full(4, 0.5 * params.haptic.homing_tolerance_rad)
+    core = HapticCore(params.model, params.haptic, np.zeros(4), np.zeros(4), 0.0, start_rad=near)
+    assert not core.homing
+    out = core.step(hin(0.0, near, Phase.NOMINAL, 0, gripper=0.0), DT_H)
+    assert not out.homing
+
+
+def test_a_recovery_during_homing_ends_homing(params: RuntimeParams) -> None:
+    core = HapticCore(params.model, params.haptic, np.zeros(4), np.zeros(4), 0.0, start_rad=START)
+    core.step(hin(0.0, START, Phase.NOMINAL, 0, gripper=0.0), DT_H)
+    out = core.step(hin(DT_H, START, Phase.RECOVERY, 1, gripper=0.0), DT_H)
+    assert not out.homing and not core.homing
+
+
+def test_an_invalid_reading_while_homing_holds_the_goal_and_stays_homing(params: RuntimeParams) -> None:
+    core = HapticCore(params.model, params.haptic, np.zeros(4), np.zeros(4), 0.0, start_rad=START)
+    first = core.step(hin(0.0, START, Phase.NOMINAL, 0, gripper=0.0), DT_H)
+    bad = hin(DT_H, np.full(4, np.nan), Phase.NOMINAL, 0, gripper=0.0)
+    out = core.step(bad, DT_H)
+    assert out.homing and not out.valid
+    np.testing.assert_array_equal(out.theta_d_rad, first.theta_d_rad)
+
+
+@pytest.mark.parametrize("start", [np.zeros(3), np.array([0.0, np.nan, 0.0, 0.0])])
+def test_a_bad_start_pose_is_refused(params: RuntimeParams, start: np.ndarray) -> None:
+    with pytest.raises(ValueError, match="start_rad"):
+        HapticCore(params.model, params.haptic, np.zeros(4), np.zeros(4), 0.0, start_rad=start)

@@ -378,6 +378,61 @@ def test_a_servo_silent_for_one_second_degrades_then_faults_frees_the_haptic_dev
     run(body())
 
 
+@pytest.mark.parametrize("hot", HOT_CYCLES)
+def test_a_read_no_servo_answers_blames_none_and_the_group_is_retried(hot: dict[str, Any]) -> None:
+    # (a whole reply late or lost: on the emulator under load, or a USB hiccup. Blaming all five would
+    # take them out of the group and probe them one at a time, which outlasts fault_after_s.)
+    async def body() -> None:
+        async with emulated(**hot) as (emu, bus, clock):
+            home = [0.0] * 5
+            await ticks(bus, clock, 10, home)
+            fault_after_s = bus._settings.fault_after_s
+            # Given every servo silent for half of fault_after_s,
+            for sid in range(1, 6):
+                emu.set_fault(sid, "silent")
+            t0 = clock.now()
+            seen: list[str] = []
+            await tick_until(
+                bus,
+                clock,
+                lambda r: seen.append(bus.health().error or "") or clock.now() - t0 > 0.5 * fault_after_s,
+                home,
+            )
+            for sid in range(1, 6):
+                emu.set_fault(sid, None)
+            # then the bus was degraded with no servo blamed, never in fault,
+            assert any("no servo answered the last read" in e for e in seen), seen[-3:]
+            assert not any("timeout" in e for e in seen), [e for e in seen if "timeout" in e][:2]
+            # and the next group read that gets through makes it ok again, no probe needed, no fault
+            await tick_until(bus, clock, lambda r: r.valid and bus.health().state is HealthState.OK, home)
+            stats = bus.statistics()
+            assert stats.silent_cycles >= 1 and stats.faults == 0
+            assert sum(stats.failures_by_servo.values()) == 0
+
+    run(body())
+
+
+@pytest.mark.parametrize("hot", HOT_CYCLES)
+def test_a_bus_silent_past_fault_after_s_faults_and_recovers_when_it_answers(hot: dict[str, Any]) -> None:
+    async def body() -> None:
+        async with emulated(**hot) as (emu, bus, clock):
+            home = [0.0] * 5
+            await ticks(bus, clock, 10, home)
+            for sid in range(1, 6):
+                emu.set_fault(sid, "silent")
+            # Given the whole bus silent (unplugged, no power), then it goes to fault by the readings' age
+            await tick_until(bus, clock, lambda r: bus.health().state is HealthState.FAULT, home)
+            assert not (await bus.read()).valid
+            for sid in range(1, 6):
+                emu.set_fault(sid, None)
+            # and when the servos answer again it resumes: ok, torque on
+            await tick_until(bus, clock, lambda r: r.valid and bus.health().state is HealthState.OK, home)
+            assert all(item_value(emu, sid, TORQUE_ENABLE) == 1 for sid in range(1, 6))
+            assert bus.statistics().faults == 1
+
+    run(body())
+
+
 def test_the_arm_bus_holds_its_last_goal_in_fault_and_keeps_torque_on() -> None:
     async def body() -> None:
         async with emulated("arm_bus", ARM) as (emu, bus, clock):

@@ -43,10 +43,9 @@ from dynamixel_sdk import (
 )
 
 from drivers.emulators.dxl_servo import FirstOrderPlant, ServoPlant
-from drivers.emulators.dynamixel import EMULATED_REPLY_WINDOW_S, DynamixelBusEmulator, create_emulator
+from drivers.emulators.dynamixel import DynamixelBusEmulator, create_emulator
 from teleopd.clock import VirtualClock
 from teleopd.errors import ConfigError
-from teleopd.wiring import load_params
 
 HAPTIC = [(i, "XM430-W350") for i in range(1, 6)]
 ARM = [(1, "XM540-W270"), (2, "XM430-W350"), (3, "XM430-W350")]
@@ -878,40 +877,16 @@ def test_config_overrides_point_the_device_at_the_emulators_pty() -> None:
         await emu.start()
         try:
             # Given a started arm-bus emulator, then its overrides select the dynamixel driver on its pty,
-            # with the emulator's reply windows (its replies come later than a servo's),
-            window = repr(EMULATED_REPLY_WINDOW_S)
             assert emu.config_overrides() == {
                 "devices.arm_bus.driver": "dynamixel",
                 "devices.arm_bus.port": emu.port_path,
-                "devices.arm_bus.reply_timeout_s": window,
-                "devices.arm_bus.retry_timeout_s": window,
-                "devices.arm_bus.read_wait_timeout_s": window,
             }
             assert emu.port_path.startswith("/dev/")
         finally:
             await emu.stop()
             await emu.stop()  # idempotent
-        # and the driver's settings take them (a reply window the driver refused would fail `run`).
-        params = load_params([], [f"{k}={v}" for k, v in emu.config_overrides().items()])
-        bus = params.device_settings["arm_bus"]
-        assert (bus.reply_timeout_s, bus.retry_timeout_s, bus.read_wait_timeout_s) == (
-            EMULATED_REPLY_WINDOW_S,
-        ) * 3
-        # With reply_window_s null the config's flight windows stay.
-        flight = create_emulator("haptic_bus", FakeWorld(), VirtualClock(), {"reply_window_s": None})
-        await flight.start()
-        try:
-            assert set(flight.config_overrides()) == {"devices.haptic_bus.driver", "devices.haptic_bus.port"}
-        finally:
-            await flight.stop()
 
     asyncio.run(main())
-
-
-@pytest.mark.parametrize("window", [0, -0.01, 2.0, "fast", True])
-def test_a_bad_reply_window_is_refused_naming_the_option(window: object) -> None:
-    with pytest.raises(ConfigError, match=r"emulators\.arm_bus\.reply_window_s: found .*expected seconds"):
-        create_emulator("arm_bus", FakeWorld(), VirtualClock(), {"reply_window_s": window})
 
 
 def test_scripted_faults_are_validated() -> None:

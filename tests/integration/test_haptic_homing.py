@@ -1,0 +1,75 @@
+"""A calibrated home pose: the daemon drives the haptic device there before its displacement commands
+the UAM (teleopd.core.HapticCore, homing), on the virtual clock with in-process devices."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+from recorders import MemoryRecorder
+
+from drivers.mock.static import StaticAutopilot, StaticMocap, StaticServoBus
+from teleopd import daemon as daemon_module
+from teleopd.clock import VirtualClock
+from teleopd.wiring import Devices, load_params
+
+START_RAD = np.array([0.2, -0.15, 0.1, 0.05, 0.3])
+"""The device (4 joints, gripper) where the person left it, away from the calibrated home."""
+HOME_RAD = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def fly(seconds: float, home: tuple[float, ...] | None) -> tuple[daemon_module.Daemon, MemoryRecorder]:
+    clock = VirtualClock()
+    params = load_params(
+        [], [f"devices.{d}.driver=mock" for d in ("haptic_bus", "arm_bus", "autopilot", "mocap")]
+    )
+    devices = Devices(
+        haptic_bus=StaticServoBus("haptic_bus", clock, START_RAD, calibrated_home_rad=home),
+        arm_bus=StaticServoBus("arm_bus", clock, np.zeros(3)),
+        autopilot=StaticAutopilot(clock),
+        mocap=StaticMocap(clock, np.array([0.0, 0.0, 1.0])),
+    )
+    rec = MemoryRecorder()
+    daemon = daemon_module.Daemon(params, devices, clock, rec)
+    asyncio.run(daemon.run(seconds))
+    return daemon, rec
+
+
+def test_the_device_is_driven_home_while_the_uam_holds_then_teleoperation_starts() -> None:
+    daemon, rec = fly(3.0, HOME_RAD)
+    states = rec.messages["/haptic/state"]
+    homing = [m["homing"] for m in states]
+    # Given a calibrated home away from where the device starts, then the first haptic ticks home it
+    assert homing[0] is True
+    assert False in homing, "homing never ended"
+    end = homing.index(False)
+    assert all(homing[:end]) and not any(homing[end:]), "homing ends once, for good"
+    t_homed = states[end]["t"]
+    # and meanwhile its goals walk from the start pose to home without a jump (the recovery law)
+    goals = np.array([m["theta_d_rad"] for m in states[: end + 1]])
+    steps = np.abs(np.diff(goals, axis=0))
+    assert np.max(steps) < 0.02, "no goal jump"
+    np.testing.assert_allclose(goals[0], START_RAD[:4], atol=0.01)
+    assert np.max(np.abs(np.array(states[end]["theta_rad"]))) <= 0.02 + 1e-9
+    # and the UAM's reference velocity stays zero until the device is home, though p_H was not
+    assert max(np.linalg.norm(m["p_H_m"]) for m in states[:end]) > 0.01
+    refs = rec.messages["/uam/reference"]
+    during = [m for m in refs if m["t"] < t_homed]
+    assert during, "control ran while homing"
+    assert all(np.allclose(m["v_d_m_s"], 0.0) for m in during)
+    # then the status says the device is home
+    assert daemon.status()["haptic_homing"] is False
+
+
+def test_the_status_says_homing_while_the_device_is_driven_home() -> None:
+    daemon, rec = fly(0.1, HOME_RAD)
+    assert all(m["homing"] for m in rec.messages["/haptic/state"])
+    assert daemon.status()["haptic_homing"] is True
+
+
+@pytest.mark.parametrize("home", [None, tuple(float(x) for x in START_RAD)])
+def test_without_a_calibration_or_at_home_there_is_no_homing(home: tuple[float, ...] | None) -> None:
+    daemon, rec = fly(0.5, home)
+    assert not any(m["homing"] for m in rec.messages["/haptic/state"])
+    assert daemon.status()["haptic_homing"] is False
