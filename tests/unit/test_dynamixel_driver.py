@@ -365,12 +365,18 @@ def test_a_servo_silent_for_one_second_degrades_then_faults_frees_the_haptic_dev
             assert "servo id 3 (j3): timeout" in (bus.health().error or "")
             # then past fault_after_s: fault, and the haptic safe state: torque off on every servo
             await tick_until(bus, clock, lambda r: bus.health().state is HealthState.FAULT, home)
-            assert all(item_value(emu, sid, TORQUE_ENABLE) == 0 for sid in (1, 2, 4, 5))
+
+            # (the emulator shares this loop: it takes the broadcast off the pty at its next turn)
+            def torque_is(value: int, ids: Sequence[int]) -> Callable[[ServoReading], bool]:
+                return lambda r: all(item_value(emu, sid, TORQUE_ENABLE) == value for sid in ids)
+
+            await tick_until(bus, clock, torque_is(0, (1, 2, 4, 5)), home, within_s=0.1)
+            assert bus.health().state is HealthState.FAULT
             await tick_until(bus, clock, lambda r: clock.now() - t_silent >= 1.0, home)
             # when the servo answers again: back to ok, torque on at goal = present
             emu.set_fault(3, None)
             r = await tick_until(bus, clock, lambda r: r.valid and bus.health().state is HealthState.OK, home)
-            assert all(item_value(emu, sid, TORQUE_ENABLE) == 1 for sid in range(1, 6))
+            await tick_until(bus, clock, torque_is(1, range(1, 6)), home, within_s=0.1)
             assert max(bus.reading_ages_s()) < 0.05
             stats = bus.statistics()
             assert stats.faults == 1 and stats.recoveries >= 2 and stats.failures_by_servo[3] >= 1
