@@ -206,6 +206,22 @@ class ControlCore:
     def phase_state(self) -> PhaseState:
         return self._phase
 
+    def follow_vehicle(self, p_m: FloatArray, yaw_rad: float) -> None:
+        """teleopd is not steering (the autopilot is not armed in OFFBOARD under its setpoints, e.g. a pilot
+        flies in POSCTL before the operator asks for offboard, or a PX4 failsafe took over): the nominal
+        reference p_c,d and yaw_d follow the vehicle, so that when OFFBOARD starts (or PX4 resumes it by
+        itself) the controller starts from where the vehicle is instead of flying back to a reference
+        integrated meanwhile (e.g. the ground position where the daemon started). Called before
+        :meth:`step` with the measured position [m, W] and yaw [rad]. Ignored in RECOVERY (its trajectory
+        is anchored at p_e) and for a non-finite input."""
+        if self._phase.phase is not Phase.NOMINAL:
+            return
+        p = float_list(p_m)
+        if len(p) != 3 or not all(map(math.isfinite, p)) or not math.isfinite(yaw_rad):
+            return
+        self._phase = dataclasses.replace(self._phase, p_d_m=np.array(p))
+        self._yaw_d = float(yaw_rad)
+
     def set_mode(self, mode: Mode) -> None:
         """Switch baseline/proposed from the next tick on (the operator's ``set_mode``). A recovery in
         progress runs to its end; the mode decides what the next detection does."""

@@ -502,6 +502,12 @@ class Daemon:
             if self._yaw_cmd_rad is None:
                 self._yaw_cmd_rad = float(euler[2])
         core = self._control_core
+        if mocap_ok and att_ok and not d.autopilot.status().offboard_under_control:
+            # Not steering: the reference follows the vehicle (ControlCore.follow_vehicle), the yaw command
+            # too, so OFFBOARD starts where the vehicle is.
+            yaw = float(euler[2])
+            core.follow_vehicle(p_m, yaw)
+            self._yaw_cmd_rad = yaw
         if self._yaw_rate_cmd_rad_s != 0.0 and self._yaw_cmd_rad is not None:
             self._yaw_cmd_rad = wrap_angle_rad(self._yaw_cmd_rad + self._yaw_rate_cmd_rad_s * dt)
         out = core.step(

@@ -28,7 +28,8 @@ What it does (issue 5; facts from ``shared/protocols/mavlink-px4.md``, cited by 
 * **Mode loss**: when PX4 leaves OFFBOARD by itself while armed (failsafe, RC override), the driver
   logs ``autopilot_mode_lost``, reports DEGRADED health and ``offboard_under_control`` False: teleopd
   is no longer steering. The control tick's setpoints still go out (PX4 ignores them outside OFFBOARD;
-  they are the stream PX4 wants to see before the operator may re-enter OFFBOARD).
+  they are the stream PX4 wants to see before the operator may re-enter OFFBOARD); meanwhile the
+  daemon's reference follows the vehicle (``ControlCore.follow_vehicle``), so they hold it where it is.
 * **Stop** (:meth:`close`): the configured stop action (hold or land) is commanded only when the
   autopilot is armed in OFFBOARD under teleopd's control; otherwise nothing is sent.
 

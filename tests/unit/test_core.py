@@ -224,3 +224,41 @@ def test_an_invalid_reading_while_homing_holds_the_goal_and_stays_homing(params:
 def test_a_bad_start_pose_is_refused(params: RuntimeParams, start: np.ndarray) -> None:
     with pytest.raises(ValueError, match="start_rad"):
         HapticCore(params.model, params.haptic, np.zeros(4), np.zeros(4), 0.0, start_rad=start)
+
+
+# --- not steering: the reference follows the vehicle ------------------------------------------------
+def hover_inputs(t: float, p: np.ndarray, yaw: float = 0.0) -> ControlInputs:
+    return ControlInputs(
+        t_s=t,
+        p_m=p,
+        v_m_s=np.zeros(3),
+        state_valid=True,
+        euler_rad=np.array([0.0, 0.0, yaw]),
+        attitude_valid=True,
+        p_h_m=np.zeros(3),
+        haptic_gripper_rad=0.0,
+        haptic_valid=True,
+        yaw_cmd_rad=yaw,
+    )
+
+
+def test_follow_vehicle_moves_the_nominal_reference_and_yaw_to_the_vehicle(params: RuntimeParams) -> None:
+    core = ControlCore(params.control, np.zeros(3), np.zeros(3), 0.0, DT_C)
+    p = np.array([0.3, -0.2, 1.1])
+    # Given the vehicle flown elsewhere by a pilot, when the core follows it, then the next tick's
+    # reference is the vehicle's position and its yaw reference the vehicle's yaw
+    core.follow_vehicle(p, 0.4)
+    out = core.step(hover_inputs(0.0, p, yaw=0.4), DT_C)
+    np.testing.assert_allclose(out.p_d_m, p, atol=1e-12)
+    assert out.yaw_d_rad == pytest.approx(0.4)
+    # and a non-finite position changes nothing
+    core.follow_vehicle(np.array([np.nan, 0.0, 0.0]), 0.0)
+    np.testing.assert_allclose(core.phase_state.p_d_m, out.p_d_m)
+
+
+def test_follow_vehicle_leaves_a_recovery_trajectory_alone(params: RuntimeParams) -> None:
+    core = ControlCore(params.control, np.zeros(3), np.zeros(3), 0.0, DT_C)
+    state = core.phase_state
+    core._phase = type(state)(**{**state.__dict__, "phase": Phase.RECOVERY})
+    core.follow_vehicle(np.array([1.0, 1.0, 1.0]), 0.0)
+    np.testing.assert_allclose(core.phase_state.p_d_m, np.zeros(3))

@@ -56,11 +56,14 @@ def sample_value(schema: Mapping[str, Any], i: int) -> Any:
 
 
 def sample_messages(n_per_topic: int) -> list[tuple[str, float, dict[str, Any]]]:
-    """Messages on every known topic, interleaved, with increasing t."""
+    """Messages on every known topic, interleaved, with strictly increasing t (the topics of one round
+    share its 10 ms: with a fixed 1 ms step, 11 topics put the last of a round on the next round's
+    first instant, and float rounding then ordered them either way)."""
     out = []
+    step = 0.01 / (len(TOPIC_SCHEMAS) + 1)
     for i in range(n_per_topic):
         for k, topic in enumerate(TOPIC_SCHEMAS):
-            out.append((topic, 0.01 * i + 0.001 * k, sample_value(TOPIC_SCHEMAS[topic], i)))
+            out.append((topic, 0.01 * i + step * k, sample_value(TOPIC_SCHEMAS[topic], i)))
     return out
 
 

@@ -1,0 +1,92 @@
+"""While teleopd is not steering (the autopilot not armed in OFFBOARD under its setpoints: a pilot flying
+in POSCTL, a PX4 failsafe), the UAM reference follows the vehicle, so OFFBOARD starts where the vehicle is
+(ControlCore.follow_vehicle); on the virtual clock with in-process devices."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import numpy as np
+from recorders import MemoryRecorder
+
+from drivers.mock.static import StaticAutopilot, StaticMocap, StaticServoBus
+from teleopd.clock import VirtualClock
+from teleopd.daemon import Daemon
+from teleopd.messages import MocapPose, ServoReading
+from teleopd.wiring import Devices, load_params
+
+CLIMB_M_S = 0.2
+"""The pilot climbs in POSCTL at this rate [m/s] (the autopilot here obeys nobody: the mocap says so)."""
+T_OFFBOARD_S = 2.0
+
+
+class QuietHaptic(StaticServoBus):
+    """A haptic bus whose readings are never valid: the operator commands no velocity (teleop v = 0)."""
+
+    async def read(self) -> ServoReading:
+        r = await super().read()
+        return ServoReading(r.stamp_s, r.position_rad, r.velocity_rad_s, r.effort_nm, False)
+
+
+class ClimbingMocap(StaticMocap):
+    """A pose climbing at CLIMB_M_S from z = 0.1 m (taken off after the daemon started on the ground)."""
+
+    async def wait_pose(self) -> MocapPose:
+        pose = await super().wait_pose()
+        position = pose.position_m + np.array([0.0, 0.0, CLIMB_M_S * pose.stamp_s])
+        return MocapPose(pose.stamp_s, pose.arrival_s, position, pose.quaternion_wxyz, True)
+
+
+def fly(commands: list[tuple[float, str]], duration_s: float) -> tuple[MemoryRecorder, list[Any]]:
+    clock = VirtualClock()
+    params = load_params(
+        [], [f"devices.{d}.driver=mock" for d in ("haptic_bus", "arm_bus", "autopilot", "mocap")]
+    )
+    devices = Devices(
+        haptic_bus=QuietHaptic("haptic_bus", clock, np.zeros(5)),
+        arm_bus=StaticServoBus("arm_bus", clock, np.zeros(3)),
+        autopilot=StaticAutopilot(clock),
+        mocap=ClimbingMocap(clock, np.array([0.0, 0.0, 0.1])),
+    )
+    rec = MemoryRecorder()
+    daemon = Daemon(params, devices, clock, rec)
+    replies: list[Any] = []
+
+    async def operator() -> None:
+        with clock.participant():
+            for t_s, command in commands:
+                await clock.sleep_until(t_s, priority=5)
+                replies.append(await daemon.handle_command(command, {}))
+
+    async def main() -> None:
+        await asyncio.gather(daemon.run(duration_s), operator())
+
+    asyncio.run(main())
+    return rec, replies
+
+
+def test_the_reference_follows_the_vehicle_until_offboard_then_holds_where_it_began() -> None:
+    rec, replies = fly([(T_OFFBOARD_S - 0.1, "arm"), (T_OFFBOARD_S, "offboard")], 3.0)
+    assert [r.get("outcome", r) for r in replies] and all("denied" not in str(r) for r in replies), replies
+    states = rec.messages["/uam/state"]
+    refs = rec.messages["/uam/reference"]
+    # Given a pilot climbing in POSCTL (teleopd not steering), then the reference stays on the vehicle
+    # (within the mocap filter's lag), where before it stayed at the daemon's start-up position
+    before = [(s, r) for s, r in zip(states, refs, strict=True) if 0.5 <= s["t"] < T_OFFBOARD_S - 0.05]
+    assert before
+    gap = max(abs(r["p_d_m"][2] - s["p_m"][2]) for s, r in before)
+    assert gap < 0.01, gap
+    assert before[-1][1]["p_d_m"][2] > 0.1 + 0.8 * CLIMB_M_S * (T_OFFBOARD_S - 0.1), "it climbed with it"
+    # when the operator has OFFBOARD, then the reference no longer follows: it holds where OFFBOARD began
+    # (the operator commands nothing) while this autopilot, which obeys nobody, keeps climbing (over
+    # 0.4 s: later the position error this makes reads as an external force and the detector fires)
+    window = (T_OFFBOARD_S + 0.05, T_OFFBOARD_S + 0.45)
+    phases = {m["phase"] for m in rec.messages["/phase"] if window[0] <= m["t"] <= window[1]}
+    assert phases == {"nominal"}
+    after = [r["p_d_m"][2] for r in refs if window[0] <= r["t"] <= window[1]]
+    at_switch = next(s["p_m"][2] for s in states if s["t"] >= T_OFFBOARD_S)
+    assert max(after) - min(after) < 1e-9
+    assert abs(after[0] - at_switch) < 0.02
+    climbed = next(s["p_m"][2] for s in states if s["t"] >= window[1]) - after[-1]
+    assert climbed > 0.5 * CLIMB_M_S * (window[1] - T_OFFBOARD_S)
