@@ -502,7 +502,8 @@ class Daemon:
             if self._yaw_cmd_rad is None:
                 self._yaw_cmd_rad = float(euler[2])
         core = self._control_core
-        if mocap_ok and att_ok and not d.autopilot.status().offboard_under_control:
+        following = mocap_ok and att_ok and not d.autopilot.status().offboard_under_control
+        if following:
             # Not steering: the reference follows the vehicle (ControlCore.follow_vehicle), the yaw command
             # too, so OFFBOARD starts where the vehicle is.
             yaw = float(euler[2])
@@ -537,7 +538,7 @@ class Daemon:
         self._control_box = _ControlMailbox(
             now, out.phase, ps.epoch, out.f_feedback_body_n, out.arm_joint_d_rad
         )
-        self._record_control(now, p_m, v_m_s, euler, out)
+        self._record_control(now, p_m, v_m_s, euler, out, following)
         if self._watchdog_period_s is not None and now >= self._next_watchdog_s:
             # Fed only here: a control loop that stops ticking stops feeding it (systemd restarts us).
             self._next_watchdog_s = now + self._watchdog_period_s
@@ -546,14 +547,26 @@ class Daemon:
             self.hooks.watchdog()
 
     def _record_control(
-        self, now: float, p_m: FloatArray, v_m_s: FloatArray, euler: FloatArray, out: ControlOutputs
+        self,
+        now: float,
+        p_m: FloatArray,
+        v_m_s: FloatArray,
+        euler: FloatArray,
+        out: ControlOutputs,
+        following: bool,
     ) -> None:
         rec = self.rec
         rec.offer_nowait("/uam/state", now, {"t": now, "p_m": p_m, "v_m_s": v_m_s, "euler_rad": euler})
         rec.offer_nowait(
             "/uam/reference",
             now,
-            {"t": now, "p_d_m": out.p_d_m, "v_d_m_s": out.v_d_m_s, "yaw_d_rad": out.yaw_d_rad},
+            {
+                "t": now,
+                "p_d_m": out.p_d_m,
+                "v_d_m_s": out.v_d_m_s,
+                "yaw_d_rad": out.yaw_d_rad,
+                "following_vehicle": following,
+            },
         )
         rec.offer_nowait(
             "/uam/command",

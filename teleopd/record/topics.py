@@ -121,6 +121,10 @@ TOPIC_SCHEMAS: dict[str, JsonSchema] = {
             "p_d_m": vector(3, "desired position p_c,d in W [m] (Eq. (5) integral or Eq. (17))"),
             "v_d_m_s": vector(3, "desired velocity in W [m/s]"),
             "yaw_d_rad": number("desired yaw [rad]"),
+            "following_vehicle": boolean(
+                "teleopd not steering (autopilot not in OFFBOARD under its setpoints): p_c,d and yaw_d were "
+                "put on the vehicle before this tick"
+            ),
         },
     ),
     "/uam/command": topic(

@@ -5,6 +5,7 @@ in POSCTL, a PX4 failsafe), the UAM reference follows the vehicle, so OFFBOARD s
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -12,8 +13,11 @@ from recorders import MemoryRecorder
 
 from drivers.mock.static import StaticAutopilot, StaticMocap, StaticServoBus
 from teleopd.clock import VirtualClock
+from teleopd.config import dump_yaml
 from teleopd.daemon import Daemon
 from teleopd.messages import MocapPose, ServoReading
+from teleopd.record.reader import Run
+from teleopd.replay import format_replay, replay
 from teleopd.wiring import Devices, load_params
 
 CLIMB_M_S = 0.2
@@ -38,7 +42,7 @@ class ClimbingMocap(StaticMocap):
         return MocapPose(pose.stamp_s, pose.arrival_s, position, pose.quaternion_wxyz, True)
 
 
-def fly(commands: list[tuple[float, str]], duration_s: float) -> tuple[MemoryRecorder, list[Any]]:
+def fly(commands: list[tuple[float, str]], duration_s: float) -> tuple[MemoryRecorder, list[Any], str]:
     clock = VirtualClock()
     params = load_params(
         [], [f"devices.{d}.driver=mock" for d in ("haptic_bus", "arm_bus", "autopilot", "mocap")]
@@ -63,11 +67,11 @@ def fly(commands: list[tuple[float, str]], duration_s: float) -> tuple[MemoryRec
         await asyncio.gather(daemon.run(duration_s), operator())
 
     asyncio.run(main())
-    return rec, replies
+    return rec, replies, dump_yaml(params.raw)
 
 
 def test_the_reference_follows_the_vehicle_until_offboard_then_holds_where_it_began() -> None:
-    rec, replies = fly([(T_OFFBOARD_S - 0.1, "arm"), (T_OFFBOARD_S, "offboard")], 3.0)
+    rec, replies, _ = fly([(T_OFFBOARD_S - 0.1, "arm"), (T_OFFBOARD_S, "offboard")], 3.0)
     assert [r.get("outcome", r) for r in replies] and all("denied" not in str(r) for r in replies), replies
     states = rec.messages["/uam/state"]
     refs = rec.messages["/uam/reference"]
@@ -90,3 +94,14 @@ def test_the_reference_follows_the_vehicle_until_offboard_then_holds_where_it_be
     assert abs(after[0] - at_switch) < 0.02
     climbed = next(s["p_m"][2] for s in states if s["t"] >= window[1]) - after[-1]
     assert climbed > 0.5 * CLIMB_M_S * (window[1] - T_OFFBOARD_S)
+
+
+def test_a_flight_teleopd_did_not_steer_replays_identically() -> None:
+    # Given a recording in which the reference followed the vehicle (no offboard: teleopd never steered),
+    # then the offline replay rebuilds the same references from the recorded flag
+    rec, _, config_yaml = fly([], 1.5)
+    refs = rec.messages["/uam/reference"]
+    assert all(r["following_vehicle"] for r in refs[1:])
+    run = Run(Path("not-steering.mcap"), {"teleopd": {"config_yaml": config_yaml}}, rec.messages)
+    result = replay(run)
+    assert result.identical, format_replay(result)
