@@ -61,7 +61,16 @@ from teleopd.estimation.torque_observer import (
     torque_observer_step_floats,
 )
 from teleopd.model.haptic_arm import HapticArmModel
-from teleopd.phase import Mode, Phase, PhaseInputs, PhaseParams, PhaseState, phase_init, phase_step
+from teleopd.phase import (
+    Mode,
+    Phase,
+    PhaseInputs,
+    PhaseParams,
+    PhaseState,
+    phase_follow_vehicle,
+    phase_init,
+    phase_step,
+)
 from teleopd.safety import SafetyParams, safe_arm_goal_floats, safe_haptic_goal_floats, safe_setpoint_floats
 from teleopd.types import FloatArray, fast_frozen_init, float_list
 
@@ -213,14 +222,13 @@ class ControlCore:
         itself) the controller starts from where the vehicle is instead of flying back to a reference
         integrated meanwhile (e.g. the ground position where the daemon started). Called before
         :meth:`step` with the measured position [m, W] and yaw [rad]. Ignored in RECOVERY (its trajectory
-        is anchored at p_e) and for a non-finite input."""
-        if self._phase.phase is not Phase.NOMINAL:
+        is anchored at p_e) and for a non-finite input (:func:`teleopd.phase.phase_follow_vehicle`)."""
+        if not math.isfinite(yaw_rad):
             return
-        p = float_list(p_m)
-        if len(p) != 3 or not all(map(math.isfinite, p)) or not math.isfinite(yaw_rad):
-            return
-        self._phase = dataclasses.replace(self._phase, p_d_m=np.array(p))
-        self._yaw_d = float(yaw_rad)
+        followed = phase_follow_vehicle(self._phase, p_m)
+        if followed is not self._phase:
+            self._phase = followed
+            self._yaw_d = float(yaw_rad)
 
     def set_mode(self, mode: Mode) -> None:
         """Switch baseline/proposed from the next tick on (the operator's ``set_mode``). A recovery in

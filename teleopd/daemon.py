@@ -179,7 +179,7 @@ class Daemon:
         with rates.control_sync mocap."""
         self._haptic_core: HapticCore | None = None
         self._homing_since_s: float | None = None
-        """Since when the haptic device is being driven to its calibrated home pose (None: not homing)."""
+        """When homing began, for the ``haptic_homed`` log line (whether it homes: the core's ``homing``)."""
         self._control_core: ControlCore | None = None
         self._latch = HealthLatch(["haptic_bus", "arm_bus", "autopilot", "mocap"])
         self._yaw_cmd_rad: float | None = None
@@ -232,7 +232,7 @@ class Daemon:
             "uptime_s": None if self._started_s is None else now - self._started_s,
             "mode": self._mode.value,
             "phase": (out.phase.value if out is not None else Phase.NOMINAL.value),
-            "haptic_homing": self._homing_since_s is not None,
+            "haptic_homing": self._haptic_core is not None and self._haptic_core.homing,
             "armed": ap.armed,
             "autopilot_mode": ap.mode,
             "autopilot_connected": ap.connected,

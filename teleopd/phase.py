@@ -22,6 +22,7 @@ returns the new state with the UAM reference (p_c,d, v_c,d) the position control
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from enum import StrEnum
@@ -121,6 +122,18 @@ def phase_init(p0_m: FloatArray, *, armed: bool = False) -> PhaseState:
         detections=0,
         epoch=0,
     )
+
+
+def phase_follow_vehicle(state: PhaseState, p_m: FloatArray) -> PhaseState:
+    """teleopd is not steering: in NOMINAL the reference p_c,d is put on the vehicle's position ``p_m``
+    [m, W], so that OFFBOARD starts there. A RECOVERY (its trajectory is anchored at p_e) and a
+    non-finite ``p_m`` leave ``state`` as it is (the same object). Pure."""
+    if state.phase is not Phase.NOMINAL:
+        return state
+    p = float_list(p_m)
+    if len(p) != 3 or not all(map(math.isfinite, p)):
+        return state
+    return dataclasses.replace(state, p_d_m=np.array(p))
 
 
 def phase_step(

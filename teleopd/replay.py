@@ -24,7 +24,6 @@ outputs could not act on a recorded flight.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tempfile
 from collections.abc import Sequence
@@ -40,9 +39,8 @@ from teleopd.control.uam import applied_thrust_vector, body_to_world_velocity, t
 from teleopd.errors import TeleopdError
 from teleopd.estimation.detector import ExtractionDetector
 from teleopd.estimation.force_observer import force_observer_init, force_observer_step
-from teleopd.phase import Phase, PhaseInputs, phase_init, phase_step
+from teleopd.phase import PhaseInputs, phase_follow_vehicle, phase_init, phase_step
 from teleopd.record.reader import Run
-from teleopd.types import float_list
 from teleopd.wiring import RuntimeParams, build_params
 
 TOLERANCE = 1e-9
@@ -167,8 +165,8 @@ def replay(run: Run, overrides: Sequence[str] = ()) -> ReplayResult:
         obs_d, f_d = force_observer_step(obs_d, v, u_c, c.observer_detection, dt)
         det = detector.update(f_d, dt)
         v_d_nom = body_to_world_velocity(teleop_velocity_body(p_h, c.teleop), float(euler[2]))
-        if refs[k].get("following_vehicle") and phase.phase is Phase.NOMINAL:
-            phase = dataclasses.replace(phase, p_d_m=np.array(float_list(p)))  # as ControlCore.follow_vehicle
+        if refs[k].get("following_vehicle"):
+            phase = phase_follow_vehicle(phase, p)  # as ControlCore.follow_vehicle
         phase, out = phase_step(
             phase,
             PhaseInputs(
