@@ -423,6 +423,8 @@ class _Exchange:
             self.result.set_exception(exc)
             return
         bus._port_lock.release()
+        if bus._inflight is self:
+            bus._inflight = None
         self.result.set_result(reading)
 
     def abandon(self) -> None:
@@ -431,6 +433,8 @@ class _Exchange:
             return
         self._stop_io()
         self.bus._port_lock.release()
+        if self.bus._inflight is self:
+            self.bus._inflight = None
         self.result.set_result(self.bus._latest)
 
     def _stop_io(self) -> None:
@@ -508,6 +512,8 @@ class DynamixelBus:
         cycle. Every piece of bus state below is changed only by the holder."""
         self._exchange: _Exchange | None = None
         """A direct read exchange started behind the last goal write (``read_ahead``), not yet consumed."""
+        self._inflight: _Exchange | None = None
+        """The direct exchange holding the port lock now, whoever awaits it (close() abandons it)."""
         self._drain_before_exchange = True
         """The last exchange or worker cycle may have left a late reply on the port: drain it first."""
         self._direct = settings.hot_cycle == "loop"
@@ -707,10 +713,10 @@ class DynamixelBus:
         if self._closed:
             return
         self._closed = True
-        ahead = self._exchange
-        if ahead is not None:
-            self._exchange = None
-            ahead.abandon()
+        self._exchange = None
+        inflight = self._inflight  # (also one a read() has taken: the worker needs the port lock now)
+        if inflight is not None:
+            inflight.abandon()
         await self._shutdown_worker(stop_state=self._opened)
         self._opened = False
 
@@ -749,7 +755,15 @@ class DynamixelBus:
         try:
             await self._wait(worker.submit(self._close_blocking, stop_state), CLOSE_TIMEOUT_S, "close")
         except DriverError as exc:
-            _log.error("dynamixel_close_failed", device=self.name, port=self._settings.port, error=str(exc))
+            _log.error(
+                "dynamixel_close_failed",
+                device=self.name,
+                port=self._settings.port,
+                error=str(exc),
+                port_lock_held=self._port_lock.locked(),
+                exchange_in_flight=self._inflight is not None,
+                worker_alive=worker.alive,
+            )
         finally:
             worker.stop()
             self._worker = None
@@ -1117,6 +1131,7 @@ class DynamixelBus:
             self._drain_before_exchange = False
             _drain(fd)
         self._stats.direct_cycles += 1
+        self._inflight = ex
         ex.t0 = self._clock.now()
         try:
             os.write(fd, prefix + self._direct_read_packet[fast])
