@@ -112,6 +112,11 @@ and possibly reboots (about 1 s each) fit well inside it."""
 CLOSE_TIMEOUT_S = 1.5
 """How long close() waits for the stop state and the port to close (the daemon allows 2 s per device)."""
 
+FORCED_TORQUE_OFF_TRIES = 3
+FORCED_TORQUE_OFF_GAP_S = 0.01
+"""A close that times out writes the torque-off SYNC WRITE this many times, this far apart (well inside the
+daemon's 2 s per device: CLOSE_TIMEOUT_S plus 20 ms)."""
+
 TORQUE_TIMEOUT_S = 1.0
 """How long set_torque() waits: one write per servo plus a read of its position."""
 
@@ -529,6 +534,11 @@ class DynamixelBus:
             False: len(self._ids) * wire.status_reply_bytes(HOT_BLOCK.size),
             True: wire.fast_reply_bytes(len(self._ids), HOT_BLOCK.size),
         }
+        self._torque_off_packet = wire.sync_write_packet(
+            torque.address, torque.size, [(sid, 0) for sid in self._ids]
+        )
+        """Torque Enable = 0 for every servo in one SYNC WRITE (the same bytes as _broadcast_torque_off):
+        what a close that the worker does not finish sends from the loop itself."""
         # Worker-only state:
         self._use_fast = False
         self._fast_ok_last = True
@@ -755,6 +765,9 @@ class DynamixelBus:
         try:
             await self._wait(worker.submit(self._close_blocking, stop_state), CLOSE_TIMEOUT_S, "close")
         except DriverError as exc:
+            forced = None
+            if stop_state and self._settings.stop_torque == "off":
+                forced = await self._force_torque_off()
             _log.error(
                 "dynamixel_close_failed",
                 device=self.name,
@@ -763,11 +776,41 @@ class DynamixelBus:
                 port_lock_held=self._port_lock.locked(),
                 exchange_in_flight=self._inflight is not None,
                 worker_alive=worker.alive,
+                torque_off_sent_from_loop=forced,
             )
         finally:
             worker.stop()
             self._worker = None
             self._health = _CLOSED
+
+    async def _force_torque_off(self) -> int:
+        """The stop state when the worker did not apply it in time (stuck in a job, or behind the port
+        lock): the torque-off SYNC WRITE written from the loop, past the lock, FORCED_TORQUE_OFF_TRIES
+        times FORCED_TORQUE_OFF_GAP_S apart (a write that collides with a reply on the half-duplex bus
+        is lost; a servo that hears any copy lets go). On the port's own descriptor when the link has
+        one, else on a descriptor opened for it. Returns how many copies reached the port (0: none,
+        the port is gone). Never raises."""
+        link = self._link
+        fd = link.fd if link is not None else None
+        own_fd: int | None = None
+        if fd is None:
+            try:
+                own_fd = fd = os.open(self._settings.port, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+            except OSError:
+                return 0
+        sent = 0
+        try:
+            for k in range(FORCED_TORQUE_OFF_TRIES):
+                if k:
+                    await asyncio.sleep(FORCED_TORQUE_OFF_GAP_S)
+                with contextlib.suppress(OSError):
+                    if os.write(fd, self._torque_off_packet) == len(self._torque_off_packet):
+                        sent += 1
+        finally:
+            if own_fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(own_fd)
+        return sent
 
     def _reading(self, valid: bool, stamp_s: float) -> ServoReading:
         servos = self._servos

@@ -24,7 +24,7 @@ import pytest
 
 from drivers.dynamixel import bus as bus_module
 from drivers.dynamixel import factory
-from drivers.dynamixel.bus import DynamixelBus
+from drivers.dynamixel.bus import CLOSE_TIMEOUT_S, DynamixelBus
 from drivers.dynamixel.calibrate import CalibrationError, calibrate_haptic
 from drivers.dynamixel.probe import format_servo_table, probe_servos
 from drivers.dynamixel.tables import (
@@ -677,6 +677,33 @@ def test_close_applies_the_stop_state_and_is_idempotent() -> None:
             await ticks(bus, clock, 5)
             await bus.close()
             assert all(item_value(emu, sid, TORQUE_ENABLE) == 1 for sid in (1, 2, 3)), "arm: holds"
+
+    run(body())
+
+
+def test_a_close_the_worker_cannot_finish_still_turns_the_haptic_torque_off_from_the_loop() -> None:
+    # (CI once saw a close time out with torque left on: the worker never ran its stop job.)
+    async def body() -> None:
+        async with emulated() as (emu, bus, clock):
+            await ticks(bus, clock, 5)
+            stuck = threading.Event()
+            worker = bus._worker
+            assert worker is not None
+            worker.post(stuck.wait, 10.0)  # a job that holds the port lock past CLOSE_TIMEOUT_S
+            try:
+                t0 = clock.now()
+                await bus.close()
+                assert clock.now() - t0 < CLOSE_TIMEOUT_S + 0.4, "close returned within its budget"
+                deadline = clock.now() + 2.0
+                while clock.now() < deadline and any(
+                    item_value(emu, sid, TORQUE_ENABLE) for sid in range(1, 6)
+                ):
+                    await asyncio.sleep(0.01)
+                torque = [item_value(emu, sid, TORQUE_ENABLE) for sid in range(1, 6)]
+            finally:
+                stuck.set()
+            assert torque == [0, 0, 0, 0, 0], "the person is free although the worker never ran the stop"
+            assert bus.health().state is HealthState.LOST
 
     run(body())
 
