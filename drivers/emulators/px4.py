@@ -45,7 +45,11 @@ The link (one UDP socket, an asyncio datagram endpoint on the running loop):
   (answered with PARAM_VALUE; unknown name: STATUSTEXT "[pm] unknown param: NAME"; type mismatch:
   "[pm] param types mismatch param: NAME"), INT32 values bytewise in the float field [FS6]
   (``px4_commander.PARAM_SPECS``: COM_OF_LOSS_T, COM_OBL_RC_ACT, COM_FAIL_ACT_T, ...).
-* TIMESYNC requests (``tc1`` 0) answered with the emulator's boot time in ns [FS7].
+* TIMESYNC requests (``tc1`` 0) answered with the emulator's boot time in ns [FS7]; and, as PX4 keeps
+  its own offset estimate to the companion from round trips it starts [TS], a TIMESYNC request sent to
+  the peer at ``timesync_rate_hz`` (the emulator's choice, 10 Hz by default; 0: never). Each answer
+  (``tc1`` the peer's time in ns, ``ts1`` the emulator's request time echoed) gives one offset sample,
+  peer clock minus emulator clock, taken at the round trip's midpoint: :attr:`Px4Emulator.timesync`.
 * ODOMETRY, VISION_POSITION_ESTIMATE, ATT_POS_MOCAP: counted (:attr:`Px4Emulator.mocap_received`),
   the last one kept as sent (:attr:`Px4Emulator.last_mocap`) with whether EKF2 would fuse it [FS7].
   The emulator's own estimate is the world's truth, not a fusion of them.
@@ -131,6 +135,9 @@ ATTITUDE_RATE_HZ = 100.0
 ATTITUDE_QUATERNION_RATE_HZ = 50.0
 LOCAL_POSITION_RATE_HZ = 30.0
 """PX4 v1.14 onboard-link defaults (module docstring)."""
+TIMESYNC_RATE_HZ = 10.0
+"""How often the emulator starts a TIMESYNC round trip with its peer [Hz] (its own choice: the fact sheet
+gives no PX4 rate)."""
 MAX_STREAM_RATE_HZ = 1000.0
 """Fastest stream SET_MESSAGE_INTERVAL may ask for here (1 ms; PX4 limits by link bandwidth)."""
 FIRMWARE_VERSION = (1, 14, 3)
@@ -224,6 +231,16 @@ class CommandRecord:
     command: int
     result: int | None
     source: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class TimesyncEstimate:
+    """One TIMESYNC round trip the emulator started: ``offset_s`` is the peer's clock minus the emulator's
+    boot clock at the round trip's midpoint, ``rtt_s`` the round trip, ``samples`` the answers so far."""
+
+    offset_s: float
+    rtt_s: float
+    samples: int
 
 
 class _Stream:
@@ -325,6 +342,7 @@ class Px4Emulator:
         disarm_preflight_delay_s: float = 10.0,
         start_position_m: Vec3 = (0.0, 0.0, 1.0),
         firmware_version: tuple[int, int, int] = FIRMWARE_VERSION,
+        timesync_rate_hz: float = TIMESYNC_RATE_HZ,
     ) -> None:
         problems = _check_arguments(
             system_id=system_id,
@@ -333,7 +351,13 @@ class Px4Emulator:
             start_mode=start_mode,
             hover_thrust_normalized=hover_thrust_normalized,
             hover_thrust_n=hover_thrust_n,
-            rates=(heartbeat_rate_hz, attitude_rate_hz, attitude_quaternion_rate_hz, local_position_rate_hz),
+            rates=(
+                heartbeat_rate_hz,
+                attitude_rate_hz,
+                attitude_quaternion_rate_hz,
+                local_position_rate_hz,
+                timesync_rate_hz,
+            ),
             world_frame=world_frame,
             offboard_loss_action=offboard_loss_action,
             hold_controller=hold_controller,
@@ -389,6 +413,9 @@ class Px4Emulator:
                 "LOCAL_POSITION_NED", local_position_rate_hz, self._local_position
             ),
         }
+        self._timesync_stream = _Stream("TIMESYNC", timesync_rate_hz, self._timesync_request)
+        """The emulator's own TIMESYNC requests (not a stream: SET_MESSAGE_INTERVAL does not reach it)."""
+        self._timesync: TimesyncEstimate | None = None
         self._control_period_s = 1.0 / CONTROL_RATE_HZ
         self._control_next_s = math.inf
         self._transport: asyncio.DatagramTransport | None = None
@@ -428,6 +455,8 @@ class Px4Emulator:
                 "socket_errors",
                 "handler_errors",
                 "timesync_replies",
+                "timesync_answers",
+                "timesync_bad_answers",
                 "peer_heartbeats",
             ),
             0,
@@ -459,7 +488,7 @@ class Px4Emulator:
         now = self._clock.now()
         self._boot_s = now
         self._control_next_s = now
-        for stream in self._streams.values():
+        for stream in self._periodic():
             stream.set_rate(stream.rate_hz, now)
         self._task = asyncio.create_task(self._run(), name="px4-emulator")
         _log.info("px4_emulator_started", listen=self.address, target=self._target, mode=self.mode)
@@ -539,6 +568,17 @@ class Px4Emulator:
         return self._setpoint
 
     @property
+    def boot_s(self) -> float:
+        """The emulator's boot time on its clock [s] (``time_boot_ms`` and TIMESYNC times count from it)."""
+        return self._boot_s
+
+    @property
+    def timesync(self) -> TimesyncEstimate | None:
+        """The last offset sample from the peer's answers to the emulator's TIMESYNC requests (None before
+        the first)."""
+        return self._timesync
+
+    @property
     def mocap_received(self) -> int:
         """ODOMETRY + VISION_POSITION_ESTIMATE + ATT_POS_MOCAP messages received."""
         return self._mocap_received
@@ -567,7 +607,7 @@ class Px4Emulator:
 
     async def _run(self) -> None:
         while True:
-            due = min(self._control_next_s, *(s.next_s for s in self._streams.values()))
+            due = min(self._control_next_s, *(s.next_s for s in self._periodic()))
             await self._clock.sleep_until(due)
             now = self._clock.now()
             try:
@@ -575,7 +615,7 @@ class Px4Emulator:
                 if self._control_next_s <= now:
                     self._control_step(now)
                     self._control_next_s = _next_deadline(self._control_next_s, self._control_period_s, now)
-                for stream in self._streams.values():
+                for stream in self._periodic():
                     if stream.next_s <= now:
                         self._send(stream.build(now))
                         stream.advance(now)
@@ -583,9 +623,12 @@ class Px4Emulator:
                 self.counters["handler_errors"] += 1
                 self._log.warning("px4_emulator_tick_failed", error=repr(exc))
                 self._control_next_s = now + self._control_period_s
-                for stream in self._streams.values():
+                for stream in self._periodic():
                     if stream.next_s <= now:
                         stream.advance(now)
+
+    def _periodic(self) -> list[_Stream]:
+        return [*self._streams.values(), self._timesync_stream]
 
     def _control_step(self, now: float) -> None:
         """Commander (failsafe, auto-disarm), then whatever the mode flies."""
@@ -1014,9 +1057,26 @@ class Px4Emulator:
             )
         )
 
+    def _timesync_request(self, now: float) -> Any:
+        return self._tx.timesync_encode(0, self._boot_ns(now))
+
+    def _boot_ns(self, now: float) -> int:
+        return int(max(0.0, now - self._boot_s) * 1e9)
+
     def _on_timesync(self, msg: Any, now: float) -> None:
         if int(msg.tc1) != 0:
-            return  # a reply to someone else's request
+            # An answer to one of the emulator's requests: ts1 is the request's send time (ns since boot).
+            sent_ns, now_ns = int(msg.ts1), self._boot_ns(now)
+            if 0 <= sent_ns <= now_ns:
+                self.counters["timesync_answers"] += 1
+                rtt_ns = now_ns - sent_ns
+                offset_ns = int(msg.tc1) - (sent_ns + now_ns) // 2
+                self._timesync = TimesyncEstimate(
+                    offset_ns / 1e9, rtt_ns / 1e9, self.counters["timesync_answers"]
+                )
+            else:
+                self.counters["timesync_bad_answers"] += 1
+            return
         self.counters["timesync_replies"] += 1
         now_ns = int(max(0.0, now - self._boot_s) * 1e9)
         self._send(self._tx.timesync_encode(now_ns, int(msg.ts1)))
@@ -1176,6 +1236,7 @@ _OPTION_TYPES: Mapping[str, str] = {
     "attitude_rate_hz": "float",
     "attitude_quaternion_rate_hz": "float",
     "local_position_rate_hz": "float",
+    "timesync_rate_hz": "float",
     "world_frame": "str",
     "offboard_loss_action": "int",
     "resume_offboard_on_signal": "bool",

@@ -11,9 +11,11 @@ What it does (issue 5; facts from ``shared/protocols/mavlink-px4.md``, cited by 
 * **In** (sections 2, 5): HEARTBEAT -> armed (base_mode bit 128) and the PX4 mode name
   (:mod:`drivers.mavlink.px4_modes`); ATTITUDE -> :meth:`latest_attitude` (the controller's phi);
   ATTITUDE_QUATERNION, LOCAL_POSITION_NED, BATTERY_STATUS when present; STATUSTEXT to the log at a
-  bounded rate, and kept as the reason for a refused command. Every reading is converted to teleopd's
-  frames (:mod:`drivers.mavlink.frames`) and stamped with its arrival time on the daemon clock (the
-  link latency, well under a millisecond on USB or loopback, is not subtracted).
+  bounded rate, and kept as the reason for a refused command; the autopilot's TIMESYNC requests are
+  answered on the daemon clock (section 7), so PX4 can map the mocap poses' capture stamps. Every
+  reading is converted to teleopd's frames (:mod:`drivers.mavlink.frames`) and stamped with its
+  arrival time on the daemon clock (the link latency, well under a millisecond on USB or loopback,
+  is not subtracted).
 * **Out** (sections 4, 5, 7): SET_ATTITUDE_TARGET only from :meth:`send_setpoint`, i.e. only by a
   control tick that ran on fresh inputs: no timer ever re-sends an old setpoint, so when teleopd stalls
   PX4's offboard-loss failsafe (COM_OF_LOSS_T) takes over. Body rates FLU -> FRD, type_mask 128
@@ -319,6 +321,7 @@ class MavlinkAutopilot:
         self.packets_before_target = 0
         self.non_autopilot_heartbeats = 0
         self.statustexts_received = 0
+        self.timesync_answered = 0
         self.heartbeats_sent = 0
         self.mode_losses = 0
         self.link_losses = 0
@@ -330,6 +333,7 @@ class MavlinkAutopilot:
             mavlink.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
             mavlink.MAVLINK_MSG_ID_COMMAND_ACK: self._on_command_ack,
             mavlink.MAVLINK_MSG_ID_PARAM_VALUE: self._on_param_value,
+            mavlink.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
         }
 
     # =========================================================================================
@@ -607,6 +611,7 @@ class MavlinkAutopilot:
             "packets_before_target": self.packets_before_target,
             "non_autopilot_heartbeats": self.non_autopilot_heartbeats,
             "statustexts_received": self.statustexts_received,
+            "timesync_answered": self.timesync_answered,
             "link_losses": self.link_losses,
             "mode_losses": self.mode_losses,
             "packets_received": s.packets_received,
@@ -913,6 +918,26 @@ class MavlinkAutopilot:
             return
         for q in queues:
             q.put_nowait(msg)
+
+    def _on_timesync(self, msg: Any, t: float) -> None:
+        """Answer the autopilot's TIMESYNC request (``tc1`` 0): ``tc1`` = the daemon clock now in ns (the
+        clock the mocap poses' ``time_usec`` is on), ``ts1`` echoed (fact sheet section 7 [TS]). From these
+        round trips PX4 estimates the offset between the clocks; once that has converged it maps the poses'
+        capture stamps onto its own clock instead of stamping them on arrival. An answer (``tc1`` not 0)
+        is to someone else's request (teleopd sends none) and is ignored."""
+        try:
+            tc1, ts1 = int(msg.tc1), int(msg.ts1)
+        except (TypeError, ValueError, OverflowError):
+            self.telemetry_invalid += 1
+            return
+        if tc1 != 0:
+            return
+        now_ns = int(self._clock.now() * 1e9)
+        if now_ns <= 0 or not -(2**63) <= ts1 < 2**63:
+            self.telemetry_invalid += 1
+            return
+        if self.link.send(self._mav.timesync_encode(now_ns, ts1)):
+            self.timesync_answered += 1
 
     def _on_param_value(self, msg: Any, t: float) -> None:
         name = str(msg.param_id)

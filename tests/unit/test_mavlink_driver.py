@@ -25,6 +25,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
+from drivers.emulators.px4 import Px4Emulator
 from drivers.mavlink import px4_modes
 from drivers.mavlink.autopilot import MavlinkAutopilot, decode_param_value
 from drivers.mavlink.factory import create, parse_settings
@@ -261,6 +262,52 @@ def test_setpoints_carry_frd_body_rates_clamped_thrust_and_ignore_attitude() -> 
         finally:
             await ap.close()
             await peer.stop()
+
+    run(body())
+
+
+def test_the_autopilots_timesync_request_is_answered_on_the_daemon_clock() -> None:
+    async def body() -> None:
+        # given a connected driver
+        peer, ap, clock = await started()
+        try:
+            # when the autopilot sends a TIMESYNC request (tc1 0) and, then, an answer to someone else
+            before_ns = int(clock.now() * 1e9)
+            peer.send(peer.mav.timesync_encode(0, 987_654_321))
+            peer.send(peer.mav.timesync_encode(55, 66))
+            await until(lambda: len(peer.of_type("TIMESYNC")) >= 1, what="the answer")
+            await asyncio.sleep(0.05)  # anything else in flight
+            after_ns = int(clock.now() * 1e9)
+            # then exactly the request is answered: ts1 echoed, tc1 the daemon clock in ns
+            (answer,) = peer.of_type("TIMESYNC")
+            assert answer.ts1 == 987_654_321
+            assert before_ns <= answer.tc1 <= after_ns
+            assert ap.timesync_answered == 1 and ap.statistics()["timesync_answered"] == 1
+        finally:
+            await ap.close()
+            await peer.stop()
+
+    run(body())
+
+
+def test_the_px4_emulators_offset_estimate_through_the_driver_is_the_clock_difference() -> None:
+    async def body() -> None:
+        clock = MonotonicClock()
+        emu = Px4Emulator(clock, None)
+        await emu.start()
+        try:
+            ap = MavlinkAutopilot("autopilot", make_settings(emu.url_for_driver()), clock)
+            await ap.open()
+            try:
+                await until(lambda: emu.timesync is not None and emu.timesync.samples >= 3, what="3 answers")
+                est = emu.timesync
+                assert est is not None
+                # the driver answers on the daemon clock; the emulator counts from its start (its boot)
+                assert est.offset_s == pytest.approx(emu.boot_s, abs=0.01)
+            finally:
+                await ap.close()
+        finally:
+            await emu.stop()
 
     run(body())
 

@@ -673,11 +673,42 @@ def test_timesync_request_gets_a_reply_echoing_ts1() -> None:
     async def body(emulator: Px4Emulator, peer: Peer, clock: Any) -> None:
         # Given a running emulator, when a TIMESYNC request (tc1 0) comes,
         peer.send(peer.mav.timesync_encode(0, 123456789))
-        reply = await peer.wait_for("TIMESYNC")
+        reply = await peer.wait_for("TIMESYNC", lambda m: m.tc1 != 0)  # (not one of its own requests)
         # then the reply echoes ts1 and carries the autopilot's time in ns.
         assert reply.ts1 == 123456789 and reply.tc1 > 0
 
     run(body)
+
+
+def test_the_emulator_starts_timesync_round_trips_and_estimates_the_peers_offset() -> None:
+    async def body(emulator: Px4Emulator, peer: Peer, clock: Any) -> None:
+        # Given a running emulator, its TIMESYNC requests reach the peer (tc1 0, ts1 its boot time in ns)
+        request = await peer.wait_for("TIMESYNC", lambda m: m.tc1 == 0)
+        assert request.ts1 >= 0
+        assert emulator.timesync is None
+        # when the peer answers with a clock 5 s ahead of the emulator's boot clock,
+        peer_offset_ns = 5_000_000_000
+        peer.send(peer.mav.timesync_encode(request.ts1 + peer_offset_ns, request.ts1))
+        await until(lambda: emulator.timesync is not None, what="an offset estimate")
+        est = emulator.timesync
+        assert est is not None
+        # then its estimate is that offset, less half the round trip (the answer left at once)
+        assert est.samples == 1 and 0.0 <= est.rtt_s < 0.5
+        assert est.offset_s == pytest.approx(5.0 - est.rtt_s / 2, abs=1e-6)
+        # and an answer echoing a time it never sent (in its future) is counted, not used
+        peer.send(peer.mav.timesync_encode(1, 10**18))
+        await until(lambda: emulator.counters["timesync_bad_answers"] == 1, what="the bad answer counted")
+        assert emulator.timesync is est
+
+    run(body)
+
+
+def test_timesync_requests_can_be_turned_off() -> None:
+    async def body(emulator: Px4Emulator, peer: Peer, clock: Any) -> None:
+        await asyncio.sleep(0.35)  # 3-4 requests at 10 Hz
+        assert not [m for _, m in peer.received if m.get_type() == "TIMESYNC"]
+
+    run(body, timesync_rate_hz=0.0)
 
 
 # ---- addressing, garbage, mocap --------------------------------------------------------------------
