@@ -87,6 +87,7 @@ haptic:
     k_tau: 15.0                    # k_tau, rad/(N m s^2) (Table I)
   goal_rate_max_rad_s: 4.0         # per-joint rate limit of the goal sent to the servos (XM430: 4.8 rad/s)
   homing_tolerance_rad: 0.02       # with a calibrated home pose: the device is driven home at start-up (the UAM hovers) until every joint is this close [rad]
+  homing_warn_after_s: 10.0        # homing that has not ended after this long is logged (haptic_homing_slow, with each joint's error), again every this long [s]
 
 mocap_filter:                      # constant-velocity Kalman filter on the mocap position -> p, v
   position_noise_m: 0.0002         # std of one mocap position sample (a calibrated OptiTrack rigid body)

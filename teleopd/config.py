@@ -285,6 +285,7 @@ SCHEMA = Section(
                 ),
                 "goal_rate_max_rad_s": number(positive=True),
                 "homing_tolerance_rad": number(positive=True),
+                "homing_warn_after_s": number(positive=True),
             }
         ),
         "mocap_filter": Section(

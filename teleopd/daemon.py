@@ -180,6 +180,8 @@ class Daemon:
         self._haptic_core: HapticCore | None = None
         self._homing_since_s: float | None = None
         """When homing began, for the ``haptic_homed`` log line (whether it homes: the core's ``homing``)."""
+        self._homing_warn_at_s = math.inf
+        """When a homing still going on is next logged (``haptic_homing_slow``)."""
         self._control_core: ControlCore | None = None
         self._latch = HealthLatch(["haptic_bus", "arm_bus", "autopilot", "mocap"])
         self._yaw_cmd_rad: float | None = None
@@ -433,11 +435,14 @@ class Daemon:
             if out.homing:
                 # Driven home: the UAM hovers (p_H = 0 commands no velocity) until the device is there.
                 self._haptic_box = _HapticMailbox(r.stamp_s, np.zeros(3), gripper_rad)
+                if now >= self._homing_warn_at_s:
+                    self._homing_slow(now, theta)
             else:
                 self._haptic_box = _HapticMailbox(r.stamp_s, out.p_h_m, gripper_rad)
                 if self._homing_since_s is not None:
                     _log.info("haptic_homed", took_s=round(now - self._homing_since_s, 3))
                     self._homing_since_s = None
+                    self._homing_warn_at_s = math.inf
         self.rec.offer_nowait(
             "/haptic/state",
             now,
@@ -453,6 +458,26 @@ class Daemon:
             },
         )
 
+    def _homing_slow(self, now: float, theta: FloatArray) -> None:
+        """Homing has not ended after ``haptic.homing_warn_after_s`` (and again as often): say how far each
+        joint still is from home. The UAM keeps hovering; nothing else changes."""
+        core = self._haptic_core
+        assert core is not None
+        self._homing_warn_at_s = now + self.p.homing_warn_after_s
+        since = self._homing_since_s if self._homing_since_s is not None else now
+        _log.warning(
+            "haptic_homing_slow",
+            device="haptic_bus",
+            homing_for_s=round(now - since, 3),
+            joint_error_rad=[round(float(a - b), 4) for a, b in zip(theta, core.theta0_rad, strict=True)],
+            tolerance_rad=self.p.haptic.homing_tolerance_rad,
+            hint=(
+                "the haptic device has not reached its calibrated home pose and the UAM hovers meanwhile: "
+                "let the device move (a hand holding it keeps it homing), or check its calibration "
+                "(teleopd calibrate haptic)"
+            ),
+        )
+
     def _start_haptic_core(
         self, now: float, theta: FloatArray, theta_dot: FloatArray, gripper_rad: float
     ) -> HapticCore:
@@ -465,6 +490,7 @@ class Daemon:
         core = HapticCore(p.model, p.haptic, np.array(home[:4]), theta_dot, gripper_rad, start_rad=theta)
         if core.homing:
             self._homing_since_s = now
+            self._homing_warn_at_s = now + p.homing_warn_after_s
             _log.warning(
                 "haptic_homing",
                 device="haptic_bus",

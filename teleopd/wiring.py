@@ -70,6 +70,8 @@ class RuntimeParams:
     control_sync_delay_s: float
     control_sync_slew: float
     recorder_queue_size: int
+    homing_warn_after_s: float
+    """haptic.homing_warn_after_s: how long homing may last before the daemon logs it (and again as often)."""
     service: ServiceParams
     sim: Any
     """The simulated world's params (drivers.sim.params.SimParams), parsed once from ``sim``."""
@@ -188,6 +190,7 @@ def build_params(raw: RawConfig) -> RuntimeParams:
         control_sync_delay_s=rates["control_sync_delay_s"],
         control_sync_slew=rates["control_sync_slew"],
         recorder_queue_size=v["recorder"]["queue_size"],
+        homing_warn_after_s=hap["homing_warn_after_s"],
         service=ServiceParams(**v["service"]),
         sim=sim_params(raw),
         device_settings=device_settings(raw),

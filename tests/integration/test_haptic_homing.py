@@ -7,6 +7,7 @@ import asyncio
 
 import numpy as np
 import pytest
+import structlog
 from recorders import MemoryRecorder
 
 from drivers.mock.static import StaticAutopilot, StaticMocap, StaticServoBus
@@ -19,13 +20,26 @@ START_RAD = np.array([0.2, -0.15, 0.1, 0.05, 0.3])
 HOME_RAD = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-def fly(seconds: float, home: tuple[float, ...] | None) -> tuple[daemon_module.Daemon, MemoryRecorder]:
+class HeldServoBus(StaticServoBus):
+    """A device a hand holds where it is: the goals never move it."""
+
+    async def write_goals(self, goal_rad: np.ndarray) -> None:
+        self.goals_written += 1
+
+
+def fly(
+    seconds: float,
+    home: tuple[float, ...] | None,
+    bus: type[StaticServoBus] = StaticServoBus,
+    overrides: tuple[str, ...] = (),
+) -> tuple[daemon_module.Daemon, MemoryRecorder]:
     clock = VirtualClock()
     params = load_params(
-        [], [f"devices.{d}.driver=mock" for d in ("haptic_bus", "arm_bus", "autopilot", "mocap")]
+        [],
+        [*(f"devices.{d}.driver=mock" for d in ("haptic_bus", "arm_bus", "autopilot", "mocap")), *overrides],
     )
     devices = Devices(
-        haptic_bus=StaticServoBus("haptic_bus", clock, START_RAD, calibrated_home_rad=home),
+        haptic_bus=bus("haptic_bus", clock, START_RAD, calibrated_home_rad=home),
         arm_bus=StaticServoBus("arm_bus", clock, np.zeros(3)),
         autopilot=StaticAutopilot(clock),
         mocap=StaticMocap(clock, np.array([0.0, 0.0, 1.0])),
@@ -73,3 +87,24 @@ def test_without_a_calibration_or_at_home_there_is_no_homing(home: tuple[float, 
     daemon, rec = fly(0.5, home)
     assert not any(m["homing"] for m in rec.messages["/haptic/state"])
     assert daemon.status()["haptic_homing"] is False
+
+
+def test_homing_that_does_not_end_is_logged_with_each_joints_error_while_the_uam_holds() -> None:
+    # Given a calibrated home and a device held away from it (it never follows its goals)
+    with structlog.testing.capture_logs() as logs:
+        daemon, rec = fly(2.5, HOME_RAD, HeldServoBus, ("haptic.homing_warn_after_s=1.0",))
+    # then homing goes on, the UAM is not commanded, and the log says so once per homing_warn_after_s
+    assert all(m["homing"] for m in rec.messages["/haptic/state"])
+    assert all(np.allclose(m["v_d_m_s"], 0.0) for m in rec.messages["/uam/reference"])
+    slow = [e for e in logs if e["event"] == "haptic_homing_slow"]
+    assert [round(e["homing_for_s"]) for e in slow] == [1, 2]
+    np.testing.assert_allclose(slow[0]["joint_error_rad"], START_RAD[:4], atol=1e-4)
+    assert "let the device move" in slow[0]["hint"]
+    assert daemon.status()["haptic_homing"] is True
+
+
+def test_homing_that_ends_in_time_logs_no_slow_warning() -> None:
+    with structlog.testing.capture_logs() as logs:
+        fly(3.0, HOME_RAD, StaticServoBus, ("haptic.homing_warn_after_s=2.0",))
+    assert [e for e in logs if e["event"] == "haptic_homed"]
+    assert not [e for e in logs if e["event"] == "haptic_homing_slow"]
