@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from _host import speed_line
 
 from drivers.emulators.px4 import Px4Emulator
 from drivers.mavlink.autopilot import MavlinkAutopilot
@@ -261,4 +262,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    print(speed_line("before"))
     main()
+    print(speed_line("after"))

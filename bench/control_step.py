@@ -13,6 +13,7 @@ import statistics
 import time
 
 import numpy as np
+from _host import speed_line
 
 from teleopd.config import load_raw
 from teleopd.core import ControlCore, ControlInputs, HapticCore, HapticInputs
@@ -84,4 +85,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    print(speed_line("before"))
     main()
+    print(speed_line("after"))

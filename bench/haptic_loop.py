@@ -21,6 +21,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from _host import speed_line
+
 from teleopd.record.reader import read_run
 from teleopd.runner import run_daemon
 
@@ -105,4 +107,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    print(speed_line("before"))
     main()
+    print(speed_line("after"))

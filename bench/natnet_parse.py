@@ -19,6 +19,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from _host import speed_line
+
 from drivers.emulators.natnet_scene import Scene
 from drivers.natnet import build
 from drivers.natnet.client import NatNetMocap
@@ -173,4 +175,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    print(speed_line("before"))
     main()
+    print(speed_line("after"))

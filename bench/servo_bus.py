@@ -29,6 +29,7 @@ import time
 from typing import Any
 
 import numpy as np
+from _host import speed_line
 
 from drivers.dynamixel import factory
 from teleopd.clock import MonotonicClock, realtime_event_loop
@@ -199,5 +200,7 @@ if __name__ == "__main__":
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--sync-read", action="store_true")
     a = ap.parse_args()
+    print(speed_line("before"))
     with asyncio.Runner(loop_factory=realtime_event_loop) as runner:  # as `teleopd run`
         runner.run(main(a.seconds, a.rate_hz, a.sync_read))
+    print(speed_line("after"))

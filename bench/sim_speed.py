@@ -12,6 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _host import speed_line
+
 from teleopd.config import resolve_scenario
 from teleopd.runner import run_simulation
 
@@ -40,4 +42,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    print(speed_line("before"))
     main()
+    print(speed_line("after"))

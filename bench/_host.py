@@ -1,0 +1,36 @@
+"""The host's speed at the time of a benchmark, printed beside its figures.
+
+This project's machines are shared virtual machines whose speed changes by 2-3x within a day (the same
+control tick measured 68 us and 122 us an hour apart, with no steal time reported), so a figure means
+little without the host's speed at the moment it was taken. :func:`speed_line` times a fixed
+interpreter workload (a plain Python loop: what the daemon's per-tick code is made of) and returns a
+line to print before and after a benchmark: two benchmark figures compare only at about the same
+index, and an index that changed during a run says the run straddled a change of speed.
+"""
+
+from __future__ import annotations
+
+import time
+
+REFERENCE_ITERATIONS = 1_000_000
+"""Iterations of the reference loop (about 0.2-0.4 s on this project's VM)."""
+
+
+def reference_loop_ms() -> float:
+    """Best of three timings of the reference loop [ms] (lower is faster)."""
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        total = 0
+        for i in range(REFERENCE_ITERATIONS):
+            total += i
+        best = min(best, time.perf_counter() - t0)
+    return 1e3 * best
+
+
+def speed_line(when: str) -> str:
+    """``host speed (WHEN): 1 M-iteration Python loop in X ms`` for the benchmark's output."""
+    return (
+        f"host speed ({when}): {REFERENCE_ITERATIONS / 1e6:g} M-iteration Python loop in "
+        f"{reference_loop_ms():.0f} ms (lower is faster; compare figures only at similar values)"
+    )

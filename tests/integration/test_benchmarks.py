@@ -1,0 +1,35 @@
+"""The benchmark scripts of ``bench/`` still run and print their figures (short runs; no timing is asserted:
+figures belong to the benchmarks themselves, design rule on benchmarks)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "bench"
+
+CASES = {
+    "control_step.py": (["--ticks", "150"], r"full step \(control \+ 1 haptic ticks\)\s+median\s+[\d.]+ us"),
+    "sim_speed.py": (["--duration", "0.5"], r"0\.5 s simulated in [\d.]+ s wall .*x[\d.]+ real time"),
+    "servo_bus.py": (["--seconds", "0.3"], r"event-loop busy time per tick .* median [\d.]+ us"),
+    "autopilot_link.py": (
+        ["--duration-s", "0.3", "--rates", "250", "--micro-n", "200"],
+        r"control\s+250 Hz, sync mocap, mocap\s+250 Hz: arrival -> wire p50 [\d.]+ ms, p99 [\d.]+ ms",
+    ),
+}
+
+
+@pytest.mark.parametrize("script", sorted(CASES))
+def test_the_benchmark_runs_and_prints_its_figures_and_the_host_speed(script: str) -> None:
+    args, figure = CASES[script]
+    done = subprocess.run(
+        [sys.executable, str(BENCH / script), *args], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert re.search(figure, done.stdout), done.stdout[-2000:]
+    speeds = re.findall(r"host speed \((before|after)\): 1 M-iteration Python loop in \d+ ms", done.stdout)
+    assert speeds == ["before", "after"], done.stdout[-2000:]
