@@ -3,8 +3,9 @@
 This project's machines are shared virtual machines whose speed changes by 2-3x within a day (the same
 control tick measured 68 us and 122 us an hour apart, with no steal time reported), so a figure means
 little without the host's speed at the moment it was taken. :func:`speed_line` times a fixed
-interpreter workload (a plain Python loop: what the daemon's per-tick code is made of) and returns a
-line to print before and after a benchmark: two benchmark figures compare only at about the same
+interpreter workload (a plain Python loop: what the daemon's per-tick code is made of) and how late
+short sleeps wake (other tenants taking the CPU), and returns a line to print before and after a
+benchmark: two benchmark figures compare only at about the same
 index, and an index that changed during a run says the run straddled a change of speed.
 """
 
@@ -28,9 +29,28 @@ def reference_loop_ms() -> float:
     return 1e3 * best
 
 
+WAKE_UPS = 200
+"""1 ms sleeps timed for the wake-up lateness (0.2 s)."""
+
+
+def wake_up_lateness_ms() -> tuple[float, float]:
+    """(p50, p99) of how late ``time.sleep(1 ms)`` returns [ms]: a host whose other tenants take the CPU
+    shows here first (the loop's best-of-three speed hides it)."""
+    late = []
+    for _ in range(WAKE_UPS):
+        t0 = time.perf_counter()
+        time.sleep(1e-3)
+        late.append(time.perf_counter() - t0 - 1e-3)
+    late.sort()
+    return 1e3 * late[WAKE_UPS // 2], 1e3 * late[int(0.99 * WAKE_UPS)]
+
+
 def speed_line(when: str) -> str:
-    """``host speed (WHEN): 1 M-iteration Python loop in X ms`` for the benchmark's output."""
+    """``host speed (WHEN): 1 M-iteration Python loop in X ms; 1 ms sleep late p50 / p99`` for the
+    benchmark's output."""
+    p50, p99 = wake_up_lateness_ms()
     return (
         f"host speed ({when}): {REFERENCE_ITERATIONS / 1e6:g} M-iteration Python loop in "
-        f"{reference_loop_ms():.0f} ms (lower is faster; compare figures only at similar values)"
+        f"{reference_loop_ms():.0f} ms; a 1 ms sleep wakes late by p50 {p50:.2f} ms, p99 {p99:.2f} ms "
+        "(lower is faster; compare figures only at similar values)"
     )

@@ -6,7 +6,10 @@ latest-value mailbox (what the NatNet driver does); the control task runs on tel
 (absolute deadlines, overruns skipped) at 250 or 500 Hz and, each tick, takes the newest sample, runs
 the real ``ControlCore.step`` (the paper's laws, observers, detector, phase machine, safety filter) and
 hands the setpoint to the MAVLink driver, which sends SET_ATTITUDE_TARGET over UDP loopback to the
-PX4-like emulator. All in one process and event loop, like ``teleopd run``.
+PX4-like emulator. The daemon's side is one process and event loop, like ``teleopd run``; the PX4
+emulator and the mocap source run in a child process of their own (``--peers process``, the default: on
+the vehicle they are other machines) or in the benchmark's own loop (``--peers in-process``, the layout
+of the figures quoted before 2026-12-17, which charges the emulator's work to teleopd's loop).
 
 Printed per control rate (no assertion; benchmarks measure and print):
 
@@ -24,7 +27,7 @@ deadlines phase-locked to the poses' arrivals, teleopd.scheduler) and ``sync moc
 (incommensurate: no lock, the rate must stay put). The loop is teleopd's real-clock loop
 (``realtime_event_loop``).
 
-Run: ``.venv/bin/python bench/autopilot_link.py [--duration-s 5] [--rates 250 500]``. The machine may be
+Run: ``.venv/bin/python bench/autopilot_link.py [--duration-s 5] [--rates 250 500] [--peers process]``. The machine may be
 shared: say so when quoting figures.
 """
 
@@ -32,9 +35,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import socket
 import statistics
 import struct
+import sys
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -86,21 +91,136 @@ def _q(xs: list[float], p: int) -> float:
     return statistics.quantiles(xs, n=100)[p - 1] if len(xs) >= 2 else float("nan")
 
 
-async def measure(control_hz: int, duration_s: float, mocap_hz: float, sync: str) -> dict[str, float]:
+PEERS_SCRIPT = """
+import asyncio, json, struct, sys, time
+from drivers.emulators.px4 import Px4Emulator
+from teleopd.clock import MonotonicClock, realtime_event_loop
+
+async def main(target_port, mocap_port, mocap_hz):
+    clock = MonotonicClock()
+    emu = Px4Emulator(clock, None, target=("127.0.0.1", target_port))
+    await emu.start()
+    loop = asyncio.get_running_loop()
+    peer = ("127.0.0.1", mocap_port)
+    tx, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=peer)
+    packet = struct.Struct("<Iddd")
+
+    async def mocap():
+        seq, t = 0, clock.now()
+        while True:
+            tx.sendto(packet.pack(seq, 0.0, 0.0, 1.0))
+            seq += 1
+            t += 1.0 / mocap_hz
+            await clock.sleep_until(t)
+
+    task = asyncio.create_task(mocap())
+    print(json.dumps({"ready": True}), flush=True)
+    reader = asyncio.StreamReader()
+    await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
+    while (line := (await reader.readline()).strip()) == b"mark":
+        print(json.dumps({"t": time.monotonic(), "n": emu.setpoints_received}), flush=True)
+    task.cancel()
+    tx.close()
+    await emu.stop()
+
+with asyncio.Runner(loop_factory=realtime_event_loop) as runner:
+    runner.run(main(int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])))
+"""
+"""``--peers process``: the PX4 emulator and the mocap source in a child process of their own (as the
+Pixhawk and the mocap PC are other machines); on ``mark`` it prints its clock and setpoint count."""
+
+
+class _Peers:
+    """The PX4 emulator and the mocap source: in this process and loop (``in-process``) or in a child
+    process (``process``). :meth:`mark` gives (time [s], setpoints the emulator has received)."""
+
+    def __init__(self, where: str, clock: MonotonicClock, target_port: int, mocap_port: int, mocap_hz: float):
+        self.where = where
+        self._clock = clock
+        self._args = (target_port, mocap_port, mocap_hz)
+        self._emu: Px4Emulator | None = None
+        self._proc: asyncio.subprocess.Process | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._tx: asyncio.DatagramTransport | None = None
+
+    async def start(self) -> None:
+        target_port, mocap_port, mocap_hz = self._args
+        if self.where == "process":
+            self._proc = await asyncio.create_subprocess_exec(
+                sys.executable,
+                "-c",
+                PEERS_SCRIPT,
+                *map(str, self._args),
+                stdin=asyncio.subprocess.PIPE,
+                stdout=asyncio.subprocess.PIPE,
+            )
+            await self._message("ready")
+            return
+        self._emu = Px4Emulator(self._clock, None, target=("127.0.0.1", target_port))
+        await self._emu.start()
+        loop = asyncio.get_running_loop()
+        self._tx, _ = await loop.create_datagram_endpoint(
+            asyncio.DatagramProtocol, remote_addr=("127.0.0.1", mocap_port)
+        )
+        self._tasks.append(asyncio.create_task(self._mocap_source(mocap_hz)))
+
+    async def _mocap_source(self, mocap_hz: float) -> None:
+        assert self._tx is not None
+        seq = 0
+        t = self._clock.now()
+        while True:
+            self._tx.sendto(MOCAP_PACKET.pack(seq, 0.0, 0.0, 1.0))
+            seq += 1
+            t += 1.0 / mocap_hz
+            await self._clock.sleep_until(t)
+
+    async def _message(self, key: str) -> dict[str, Any]:
+        assert self._proc is not None and self._proc.stdout is not None
+        while line := await self._proc.stdout.readline():
+            if line.startswith(b"{") and key in (msg := json.loads(line)):
+                return dict(msg)
+        raise RuntimeError(f"the peers' process ended before reporting {key!r}")
+
+    async def mark(self) -> tuple[float, int]:
+        if self._proc is None:
+            assert self._emu is not None
+            return self._clock.now(), self._emu.setpoints_received
+        assert self._proc.stdin is not None
+        self._proc.stdin.write(b"mark\n")
+        msg = await self._message("n")
+        return float(msg["t"]), int(msg["n"])
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        if self._tx is not None:
+            self._tx.close()
+        if self._emu is not None:
+            await self._emu.stop()
+        if self._proc is not None:
+            assert self._proc.stdin is not None
+            self._proc.stdin.write(b"stop\n")
+            self._proc.stdin.close()
+            try:
+                await asyncio.wait_for(self._proc.wait(), 10.0)
+            except TimeoutError:
+                self._proc.kill()
+
+
+async def measure(
+    control_hz: int, duration_s: float, mocap_hz: float, sync: str, peers_where: str
+) -> dict[str, float]:
     clock = MonotonicClock()
     params = build_params(load_raw())
     port = _free_udp_port()
-    emu = Px4Emulator(clock, None, target=("127.0.0.1", port))
-    await emu.start()
-    settings = parse_mavlink_settings({"url": f"udpin:127.0.0.1:{port}"}, "bench")
-    ap = MavlinkAutopilot("autopilot", settings, clock)
-    await ap.open()
     loop = asyncio.get_running_loop()
     mocap = _MocapEndpoint(clock)
     rx, _ = await loop.create_datagram_endpoint(lambda: mocap, local_addr=("127.0.0.1", 0))
-    tx, _ = await loop.create_datagram_endpoint(
-        asyncio.DatagramProtocol, remote_addr=rx.get_extra_info("sockname")
-    )
+    peers = _Peers(peers_where, clock, port, rx.get_extra_info("sockname")[1], mocap_hz)
+    settings = parse_mavlink_settings({"url": f"udpin:127.0.0.1:{port}"}, "bench")
+    ap = MavlinkAutopilot("autopilot", settings, clock)
+    await peers.start()
+    await ap.open()
 
     dt = 1.0 / control_hz
     core = ControlCore(params.control, np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0, dt)
@@ -142,15 +262,6 @@ async def measure(control_hz: int, duration_s: float, mocap_hz: float, sync: str
             last_seq = sample.seq
             to_wire_s.append(t_sent - sample.arrival_s)
 
-    async def mocap_source() -> None:
-        seq = 0
-        t = clock.now()
-        while True:
-            tx.sendto(MOCAP_PACKET.pack(seq, 0.0, 0.0, 1.0))
-            seq += 1
-            t += 1.0 / mocap_hz
-            await clock.sleep_until(t)
-
     def phase_ref() -> float | None:
         sample = mocap.latest
         return None if sample is None else sample.arrival_s + params.control_sync_delay_s
@@ -166,18 +277,17 @@ async def measure(control_hz: int, duration_s: float, mocap_hz: float, sync: str
     )
     try:
         async with asyncio.TaskGroup() as tg:
-            tasks = [tg.create_task(mocap_source()), *scheduler.start(tg)]
+            tasks = scheduler.start(tg)
             await clock.sleep_until(t_start + WARM_UP_S)
-            n0, t0 = emu.setpoints_received, clock.now()
-            await clock.sleep_until(t0 + duration_s)
-            n1, t1 = emu.setpoints_received, clock.now()
+            t0, n0 = await peers.mark()
+            await clock.sleep_until(clock.now() + duration_s)
+            t1, n1 = await peers.mark()
             for task in tasks:
                 task.cancel()
     finally:
-        tx.close()
         rx.close()
         await ap.close()
-        await emu.stop()
+        await peers.stop()
     rate = (n1 - n0) / (t1 - t0)
     stats = next(s for s in scheduler.statistics() if s.name == "control")
     return {
@@ -240,6 +350,13 @@ def main() -> None:
     ap.add_argument("--rates", type=int, nargs="+", default=[250, 500], help="control rates [Hz]")
     ap.add_argument("--mocap-hz", type=float, default=120.0)
     ap.add_argument("--micro-n", type=int, default=5000, help="calls timed per hot path (0: skip)")
+    ap.add_argument(
+        "--peers",
+        choices=["process", "in-process"],
+        default="process",
+        help="the PX4 emulator and the mocap source in a child process (default: as on the vehicle, where "
+        "they are other machines) or in the benchmark's own loop",
+    )
     args = ap.parse_args()
     if args.micro_n > 0:
         m = asyncio.run(micro(args.micro_n))
@@ -250,9 +367,10 @@ def main() -> None:
     for rate in args.rates:
         for sync, mocap_hz in (("none", args.mocap_hz), ("mocap", float(rate)), ("mocap", args.mocap_hz)):
             with asyncio.Runner(loop_factory=realtime_event_loop) as runner:
-                r = runner.run(measure(rate, args.duration_s, mocap_hz, sync))
+                r = runner.run(measure(rate, args.duration_s, mocap_hz, sync, args.peers))
             print(
-                f"control {r['control_hz']:4.0f} Hz, sync {sync:5s}, mocap {mocap_hz:5.0f} Hz: "
+                f"[peers {args.peers}] control {r['control_hz']:4.0f} Hz, sync {sync:5s}, "
+                f"mocap {mocap_hz:5.0f} Hz: "
                 "arrival -> wire "
                 f"p50 {r['arrival_p50_ms']:.3f} ms, p99 {r['arrival_p99_ms']:.3f} ms (n={r['samples']:.0f}); "
                 f"tick -> wire p50 {r['tick_p50_ms']:.3f} ms, p99 {r['tick_p99_ms']:.3f} ms; "

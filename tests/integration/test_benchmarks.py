@@ -18,7 +18,8 @@ CASES = {
     "servo_bus.py": (["--seconds", "0.3"], r"event-loop busy time per tick .* median [\d.]+ us"),
     "autopilot_link.py": (
         ["--duration-s", "0.3", "--rates", "250", "--micro-n", "200"],
-        r"control\s+250 Hz, sync mocap, mocap\s+250 Hz: arrival -> wire p50 [\d.]+ ms, p99 [\d.]+ ms",
+        r"\[peers process\] control\s+250 Hz, sync mocap, mocap\s+250 Hz: "
+        r"arrival -> wire p50 [\d.]+ ms, p99 [\d.]+ ms",
     ),
 }
 
@@ -31,5 +32,7 @@ def test_the_benchmark_runs_and_prints_its_figures_and_the_host_speed(script: st
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert re.search(figure, done.stdout), done.stdout[-2000:]
-    speeds = re.findall(r"host speed \((before|after)\): 1 M-iteration Python loop in \d+ ms", done.stdout)
+    speeds = re.findall(
+        r"host speed \((before|after)\): 1 M-iteration Python loop in \d+ ms; a 1 ms sleep", done.stdout
+    )
     assert speeds == ["before", "after"], done.stdout[-2000:]
