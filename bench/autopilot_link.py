@@ -27,8 +27,8 @@ deadlines phase-locked to the poses' arrivals, teleopd.scheduler) and ``sync moc
 (incommensurate: no lock, the rate must stay put). The loop is teleopd's real-clock loop
 (``realtime_event_loop``).
 
-Run: ``.venv/bin/python bench/autopilot_link.py [--duration-s 5] [--rates 250 500] [--peers process]``. The machine may be
-shared: say so when quoting figures.
+Run: ``.venv/bin/python bench/autopilot_link.py [--duration-s 5] [--rates 250 500] [--peers process]``.
+The machine may be shared: say so when quoting figures.
 """
 
 from __future__ import annotations
