@@ -422,10 +422,15 @@ class HapticCore:
     Home pose: ``theta0_rad`` is theta_H,0, the pose p_H is measured from and recovery returns to.
     Without a calibration it is the pose at start-up (the paper's). With a calibrated home pose the
     device may start elsewhere (``start_rad``): then the core first *homes* it, driving the goals to
-    theta_H,0 by the recovery law (18) with the gripper held, its outputs marked ``homing`` (the
+    theta_H,0 with the gripper held, its outputs marked ``homing`` (the
     caller must not command the UAM from that p_H), until every arm joint is within
     ``params.homing_tolerance_rad``; then nominal starts from where the device is, as after a
     recovery (item 15). A phase transition ends homing too (recovery drives to theta_H,0 itself).
+    Homing law (not the paper's; decision): the recovery law (18) applied to the goal instead of the
+    measured pose, theta_H,d' = -K_recovery (theta_H,d - theta_H,0): the goal glides to home at
+    K_recovery's rates and stops there, so a device held still is pulled home (the servos' current
+    limit bounds the pull) but never toward a goal wound up past home, as (18) on the measured pose
+    would do while it cannot move.
     """
 
     def __init__(
@@ -457,7 +462,7 @@ class HapticCore:
         self._obs_tau_hat: list[float] | tuple[float, ...] = obs.tau_hat_nm.tolist()
         self._obs_prev: list[float] | tuple[float, ...] | None = None
         # Eq. (12)/(18)'s state: theta_H,d and its rate; Eq. (15)'s: theta_g,d and its rate. They start
-        # at the start pose, so no goal jumps (homing then moves them at the recovery law's pace).
+        # at the start pose, so no goal jumps (homing then glides them home at K_recovery's rates).
         self._adm_d: list[float] | tuple[float, ...] = start.tolist()
         self._adm_w: list[float] | tuple[float, ...] = [0.0, 0.0, 0.0, 0.0]
         self._grip: tuple[float, float] = (self.gripper0_rad, 0.0)
@@ -522,13 +527,18 @@ class HapticCore:
             self._adm_d = list(th)
             self._adm_w = [0.0, 0.0, 0.0, 0.0]
         if homing or self._phase is Phase.RECOVERY:
+            # Recovery: eq. (18) on the measured pose, as the paper. Homing: the same law on the goal itself
+            # (theta_H,d -> theta_H,0 at K_recovery's rates), so a device a hand holds still does not wind
+            # its goal up past home (and swing there when let go).
+            driven_l = self._adm_d if homing else th
             adm = None
             if p.recovery._diagonal and timed:
-                adm = haptic_recovery_step_diagonal_floats(self._adm_d, th, self._theta0_l, p.recovery, dt_s)
-            if adm is None:
-                st = haptic_recovery_step(
-                    self._admittance_state(), x.theta_rad, self.theta0_rad, p.recovery, dt_s
+                adm = haptic_recovery_step_diagonal_floats(
+                    self._adm_d, driven_l, self._theta0_l, p.recovery, dt_s
                 )
+            if adm is None:
+                driven = np.array(driven_l, dtype=np.float64) if homing else x.theta_rad
+                st = haptic_recovery_step(self._admittance_state(), driven, self.theta0_rad, p.recovery, dt_s)
                 self._adm_d, self._adm_w = st.theta_d_rad.tolist(), st.theta_d_dot_rad_s.tolist()
             else:
                 self._adm_d, self._adm_w = adm[0:4], adm[4:8]

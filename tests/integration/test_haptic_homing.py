@@ -27,6 +27,14 @@ class HeldServoBus(StaticServoBus):
         self.goals_written += 1
 
 
+class HeldThenFreedServoBus(StaticServoBus):
+    """A device a hand holds where it is for its first 1.5 s, then lets go (it follows its goals)."""
+
+    async def write_goals(self, goal_rad: np.ndarray) -> None:
+        if self._clock.now() >= 1.5:
+            await super().write_goals(goal_rad)
+
+
 def fly(
     seconds: float,
     home: tuple[float, ...] | None,
@@ -94,8 +102,14 @@ def test_homing_that_does_not_end_is_logged_with_each_joints_error_while_the_uam
     with structlog.testing.capture_logs() as logs:
         daemon, rec = fly(2.5, HOME_RAD, HeldServoBus, ("haptic.homing_warn_after_s=1.0",))
     # then homing goes on, the UAM is not commanded, and the log says so once per homing_warn_after_s
-    assert all(m["homing"] for m in rec.messages["/haptic/state"])
+    states = rec.messages["/haptic/state"]
+    assert all(m["homing"] for m in states)
     assert all(np.allclose(m["v_d_m_s"], 0.0) for m in rec.messages["/uam/reference"])
+    # and the goals glide to home and stop there: never wound up past it (it would swing there when let go)
+    goals = np.array([m["theta_d_rad"] for m in states])
+    low, high = np.minimum(START_RAD[:4], HOME_RAD[:4]), np.maximum(START_RAD[:4], HOME_RAD[:4])
+    assert np.all(goals >= low - 1e-9) and np.all(goals <= high + 1e-9), (goals.min(0), goals.max(0))
+    np.testing.assert_allclose(goals[-1], HOME_RAD[:4], atol=0.01)
     slow = [e for e in logs if e["event"] == "haptic_homing_slow"]
     assert [round(e["homing_for_s"]) for e in slow] == [1, 2]
     np.testing.assert_allclose(slow[0]["joint_error_rad"], START_RAD[:4], atol=1e-4)
@@ -108,3 +122,11 @@ def test_homing_that_ends_in_time_logs_no_slow_warning() -> None:
         fly(3.0, HOME_RAD, StaticServoBus, ("haptic.homing_warn_after_s=2.0",))
     assert [e for e in logs if e["event"] == "haptic_homed"]
     assert not [e for e in logs if e["event"] == "haptic_homing_slow"]
+
+
+def test_the_slow_homing_warning_stops_once_the_device_is_home() -> None:
+    with structlog.testing.capture_logs() as logs:
+        daemon, _ = fly(4.0, HOME_RAD, HeldThenFreedServoBus, ("haptic.homing_warn_after_s=1.0",))
+    events = [e["event"] for e in logs if e["event"] in ("haptic_homing_slow", "haptic_homed")]
+    assert events == ["haptic_homing_slow", "haptic_homed"]
+    assert daemon.status()["haptic_homing"] is False
