@@ -46,6 +46,13 @@ class MonotonicClock:
         """Seconds since this clock was made; safe in the hot loop."""
         return time.monotonic() - self._origin
 
+    @property
+    def host_monotonic_offset_s(self) -> float:
+        """``time.monotonic()`` at this clock's zero: ``now() + host_monotonic_offset_s`` is the host's
+        CLOCK_MONOTONIC (seconds since boot), which does not restart with the daemon (for stamps another
+        machine keeps a clock offset to, e.g. PX4's TIMESYNC)."""
+        return self._origin
+
     async def sleep_until(self, t_s: float, priority: int = 0) -> None:
         """Sleep until ``t_s`` on this clock (returns at once, after yielding, if it is past)."""
         delay = t_s - self.now()

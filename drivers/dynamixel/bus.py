@@ -63,6 +63,7 @@ import math
 import os
 import queue
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -767,7 +768,7 @@ class DynamixelBus:
         except DriverError as exc:
             forced = None
             if stop_state and self._settings.stop_torque == "off":
-                forced = await self._force_torque_off()
+                forced = self._force_torque_off()
             _log.error(
                 "dynamixel_close_failed",
                 device=self.name,
@@ -783,33 +784,30 @@ class DynamixelBus:
             self._worker = None
             self._health = _CLOSED
 
-    async def _force_torque_off(self) -> int:
+    def _force_torque_off(self) -> int:
         """The stop state when the worker did not apply it in time (stuck in a job, or behind the port
         lock): the torque-off SYNC WRITE written from the loop, past the lock, FORCED_TORQUE_OFF_TRIES
         times FORCED_TORQUE_OFF_GAP_S apart (a write that collides with a reply on the half-duplex bus
-        is lost; a servo that hears any copy lets go). On the port's own descriptor when the link has
-        one, else on a descriptor opened for it. Returns how many copies reached the port (0: none,
-        the port is gone). Never raises."""
-        link = self._link
-        fd = link.fd if link is not None else None
-        own_fd: int | None = None
-        if fd is None:
-            try:
-                own_fd = fd = os.open(self._settings.port, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
-            except OSError:
-                return 0
+        is lost; a servo that hears any copy lets go). On a descriptor of its own, opened on the port's
+        path (the tty keeps its baud rate; the link's descriptor could be closed by a worker finishing
+        late, and its number reused by another file meanwhile). Blocks the loop for the gaps (20 ms, once,
+        while stopping: nothing to cancel it half way). Returns how many copies reached the port (0:
+        none, the port is gone). Never raises."""
+        try:
+            fd = os.open(self._settings.port, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError:
+            return 0
         sent = 0
         try:
             for k in range(FORCED_TORQUE_OFF_TRIES):
                 if k:
-                    await asyncio.sleep(FORCED_TORQUE_OFF_GAP_S)
+                    time.sleep(FORCED_TORQUE_OFF_GAP_S)
                 with contextlib.suppress(OSError):
                     if os.write(fd, self._torque_off_packet) == len(self._torque_off_packet):
                         sent += 1
         finally:
-            if own_fd is not None:
-                with contextlib.suppress(OSError):
-                    os.close(own_fd)
+            with contextlib.suppress(OSError):
+                os.close(fd)
         return sent
 
     def _reading(self, valid: bool, stamp_s: float) -> ServoReading:

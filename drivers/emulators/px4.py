@@ -1064,7 +1064,7 @@ class Px4Emulator:
         return int(max(0.0, now - self._boot_s) * 1e9)
 
     def _on_timesync(self, msg: Any, now: float) -> None:
-        if int(msg.tc1) != 0:
+        if int(msg.tc1) > 0:
             # An answer to one of the emulator's requests: ts1 is the request's send time (ns since boot).
             sent_ns, now_ns = int(msg.ts1), self._boot_ns(now)
             if 0 <= sent_ns <= now_ns:
@@ -1076,6 +1076,9 @@ class Px4Emulator:
                 )
             else:
                 self.counters["timesync_bad_answers"] += 1
+            return
+        if int(msg.tc1) < 0:
+            self.counters["timesync_bad_answers"] += 1
             return
         self.counters["timesync_replies"] += 1
         now_ns = int(max(0.0, now - self._boot_s) * 1e9)

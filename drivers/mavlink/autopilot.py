@@ -68,6 +68,7 @@ from drivers.mavlink.frames import (
 from drivers.mavlink.link import MavlinkLink
 from drivers.mavlink.settings import MavlinkSettings, MocapMessage
 from drivers.mavlink.throttle import LogThrottle, RateBudget
+from teleopd.clock import MonotonicClock
 from teleopd.messages import (
     AUTOPILOT_COMMANDS,
     AttitudeReading,
@@ -322,6 +323,10 @@ class MavlinkAutopilot:
         self.non_autopilot_heartbeats = 0
         self.statustexts_received = 0
         self.timesync_answered = 0
+        self._stamp_offset_s = clock.host_monotonic_offset_s if isinstance(clock, MonotonicClock) else 0.0
+        """Added to daemon-clock times sent to PX4 (mocap ``time_usec``, TIMESYNC ``tc1``): on the real clock
+        they go out on the host's CLOCK_MONOTONIC, so a restarted daemon does not jump the clock PX4 keeps
+        its TIMESYNC offset to."""
         self.heartbeats_sent = 0
         self.mode_losses = 0
         self.link_losses = 0
@@ -480,7 +485,8 @@ class MavlinkAutopilot:
 
         ``pose`` is in W (position [m], quaternion (w, x, y, z) of body FLU in W), converted here to
         PX4's local frame (LOCAL_FRD for ``world_frame: flu``, LOCAL_NED for ``enu``) and body FRD;
-        stamped with its capture time ``stamp_s`` in microseconds of the daemon clock (PX4 maps it
+        stamped with its capture time ``stamp_s`` in microseconds, on the host's CLOCK_MONOTONIC when the
+        daemon runs on the real clock (the clock the driver's TIMESYNC answers use: PX4 maps the stamp
         through TIMESYNC when that has converged, else stamps on arrival: set EKF2_EV_DELAY to the
         mocap-to-PX4 latency). Velocity and covariances are sent as unknown (NaN). A pose that is
         not tracking-valid or not finite is dropped and counted; the first pose after such a gap
@@ -507,7 +513,7 @@ class MavlinkAutopilot:
         frame = self._frame
         x, y, z = vector_world_to_px4(p, frame)
         q_px4 = quaternion_world_to_px4(q, frame)
-        usec = max(0, int(pose.stamp_s * _US_PER_S))
+        usec = max(0, int((pose.stamp_s + self._stamp_offset_s) * _US_PER_S))
         msg: Any
         if self.settings.mocap_message is MocapMessage.ODOMETRY:
             pose_frame = (
@@ -920,8 +926,9 @@ class MavlinkAutopilot:
             q.put_nowait(msg)
 
     def _on_timesync(self, msg: Any, t: float) -> None:
-        """Answer the autopilot's TIMESYNC request (``tc1`` 0): ``tc1`` = the daemon clock now in ns (the
-        clock the mocap poses' ``time_usec`` is on), ``ts1`` echoed (fact sheet section 7 [TS]). From these
+        """Answer the autopilot's TIMESYNC request (``tc1`` 0): ``tc1`` = now in ns on the clock the mocap
+        poses' ``time_usec`` is on (the host's CLOCK_MONOTONIC on the real clock), ``ts1`` echoed (fact
+        sheet section 7 [TS]). From these
         round trips PX4 estimates the offset between the clocks; once that has converged it maps the poses'
         capture stamps onto its own clock instead of stamping them on arrival. An answer (``tc1`` not 0)
         is to someone else's request (teleopd sends none) and is ignored."""
@@ -932,7 +939,7 @@ class MavlinkAutopilot:
             return
         if tc1 != 0:
             return
-        now_ns = int(self._clock.now() * 1e9)
+        now_ns = int((self._clock.now() + self._stamp_offset_s) * 1e9)
         if now_ns <= 0 or not -(2**63) <= ts1 < 2**63:
             self.telemetry_invalid += 1
             return

@@ -271,14 +271,15 @@ def test_the_autopilots_timesync_request_is_answered_on_the_daemon_clock() -> No
         # given a connected driver
         peer, ap, clock = await started()
         try:
-            # when the autopilot sends a TIMESYNC request (tc1 0) and, then, an answer to someone else
-            before_ns = int(clock.now() * 1e9)
-            peer.send(peer.mav.timesync_encode(0, 987_654_321))
+            # when the autopilot sends an answer to someone else's request and then a request (tc1 0)
+            host_s = clock.host_monotonic_offset_s
+            before_ns = int((clock.now() + host_s) * 1e9)
             peer.send(peer.mav.timesync_encode(55, 66))
+            peer.send(peer.mav.timesync_encode(0, 987_654_321))
             await until(lambda: len(peer.of_type("TIMESYNC")) >= 1, what="the answer")
-            await asyncio.sleep(0.05)  # anything else in flight
-            after_ns = int(clock.now() * 1e9)
-            # then exactly the request is answered: ts1 echoed, tc1 the daemon clock in ns
+            after_ns = int((clock.now() + host_s) * 1e9)
+            # then only the request was answered (the other, handled before it, was not): ts1 echoed,
+            # tc1 now on the host's CLOCK_MONOTONIC in ns (the clock of the mocap stamps)
             (answer,) = peer.of_type("TIMESYNC")
             assert answer.ts1 == 987_654_321
             assert before_ns <= answer.tc1 <= after_ns
@@ -302,8 +303,10 @@ def test_the_px4_emulators_offset_estimate_through_the_driver_is_the_clock_diffe
                 await until(lambda: emu.timesync is not None and emu.timesync.samples >= 3, what="3 answers")
                 est = emu.timesync
                 assert est is not None
-                # the driver answers on the daemon clock; the emulator counts from its start (its boot)
-                assert est.offset_s == pytest.approx(emu.boot_s, abs=0.01)
+                # the driver answers on the host's CLOCK_MONOTONIC; the emulator counts from its start (its
+                # boot): the offset, known to half the round trip, is the emulator's boot on that clock
+                expected_s = emu.boot_s + clock.host_monotonic_offset_s
+                assert abs(est.offset_s - expected_s) <= est.rtt_s / 2 + 1e-6
             finally:
                 await ap.close()
         finally:
@@ -887,7 +890,7 @@ def mocap(t: float, valid: bool = True) -> MocapPose:
 
 def test_mocap_pose_goes_out_as_odometry_in_local_frd() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
+        peer, ap, clock = await started()
         try:
             # given a pose in W (the fact sheet's example); when sent
             ap.send_mocap_pose(mocap(1.5))
@@ -901,7 +904,8 @@ def test_mocap_pose_goes_out_as_odometry_in_local_frd() -> None:
             assert m.q == pytest.approx([0.9659, 0.0, 0.0, -0.2588], abs=1e-4)
             assert m.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_VISION
             assert math.isnan(m.vx) and math.isnan(m.pose_covariance[0])
-            assert m.time_usec == 1_500_000 and m.reset_counter == 0
+            # stamped with its capture time on the host's CLOCK_MONOTONIC (the TIMESYNC answers' clock)
+            assert m.time_usec == int((1.5 + clock.host_monotonic_offset_s) * 1e6) and m.reset_counter == 0
             # and after a tracking gap the reset counter moves on
             ap.send_mocap_pose(mocap(1.6, valid=False))
             ap.send_mocap_pose(mocap(1.7))
@@ -921,7 +925,7 @@ def test_mocap_pose_goes_out_as_odometry_in_local_frd() -> None:
 
 def test_mocap_pose_as_vision_position_estimate_in_local_ned_for_an_enu_world() -> None:
     async def body() -> None:
-        peer, ap, _ = await started(
+        peer, ap, clock = await started(
             settings={"mocap_message": "vision_position_estimate", "world_frame": "enu"}
         )
         try:
@@ -931,7 +935,7 @@ def test_mocap_pose_as_vision_position_estimate_in_local_ned_for_an_enu_world() 
             assert (m.x, m.y, m.z) == pytest.approx((2.0, 1.0, -0.5))
             assert (m.roll, m.pitch) == pytest.approx((0.0, 0.0), abs=1e-9)
             assert m.yaw == pytest.approx(math.radians(60.0))
-            assert m.usec == 2_000_000
+            assert m.usec == int((2.0 + clock.host_monotonic_offset_s) * 1e6)
         finally:
             await ap.close()
             await peer.stop()
