@@ -440,7 +440,17 @@ class Daemon:
             else:
                 self._haptic_box = _HapticMailbox(r.stamp_s, out.p_h_m, gripper_rad)
                 if self._homing_since_s is not None:
-                    _log.info("haptic_homed", took_s=round(now - self._homing_since_s, 3))
+                    core = self._haptic_core
+                    error = float(np.max(np.abs(theta - core.theta0_rad)))
+                    if error <= p.haptic.homing_tolerance_rad:
+                        _log.info("haptic_homed", took_s=round(now - self._homing_since_s, 3))
+                    else:  # a phase transition ended it (recovery drives the device home by itself)
+                        _log.info(
+                            "haptic_homing_ended",
+                            took_s=round(now - self._homing_since_s, 3),
+                            reason="phase transition",
+                            joint_error_max_rad=round(error, 4),
+                        )
                     self._homing_since_s = None
                     self._homing_warn_at_s = math.inf
         self.rec.offer_nowait(
