@@ -351,6 +351,12 @@ def main() -> None:
     ap.add_argument("--mocap-hz", type=float, default=120.0)
     ap.add_argument("--micro-n", type=int, default=5000, help="calls timed per hot path (0: skip)")
     ap.add_argument(
+        "--loop-wait",
+        choices=["sleep", "spin"],
+        default="sleep",
+        help="the event loop's wait (config rates.loop_wait): sleep in select() or busy-wait",
+    )
+    ap.add_argument(
         "--peers",
         choices=["process", "in-process"],
         default="process",
@@ -366,10 +372,11 @@ def main() -> None:
         )
     for rate in args.rates:
         for sync, mocap_hz in (("none", args.mocap_hz), ("mocap", float(rate)), ("mocap", args.mocap_hz)):
-            with asyncio.Runner(loop_factory=realtime_event_loop) as runner:
+            with asyncio.Runner(loop_factory=lambda: realtime_event_loop(args.loop_wait)) as runner:
                 r = runner.run(measure(rate, args.duration_s, mocap_hz, sync, args.peers))
             print(
-                f"[peers {args.peers}] control {r['control_hz']:4.0f} Hz, sync {sync:5s}, "
+                f"[peers {args.peers}, loop {args.loop_wait}] "
+                f"control {r['control_hz']:4.0f} Hz, sync {sync:5s}, "
                 f"mocap {mocap_hz:5.0f} Hz: "
                 "arrival -> wire "
                 f"p50 {r['arrival_p50_ms']:.3f} ms, p99 {r['arrival_p99_ms']:.3f} ms (n={r['samples']:.0f}); "

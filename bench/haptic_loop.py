@@ -7,8 +7,8 @@ outside teleopd) with its own simulated world, serving a pty; the daemon (``run_
 Prints the haptic task's achieved rate, its lateness and skipped deadlines, and the bus's counters.
 Asserts nothing (design: benchmarks measure and print).
 
-Usage: ``python bench/haptic_loop.py [--seconds S] [--hot-cycle loop|worker] [--haptic-hz N]
-[--others sim|mock]``.
+Usage: ``python bench/haptic_loop.py [--seconds S] [--hot-cycle loop|worker] [--loop-wait sleep|spin]
+[--haptic-hz N] [--others sim|mock]``.
 """
 
 from __future__ import annotations
@@ -61,6 +61,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--hot-cycle", choices=["loop", "worker"], default="loop")
+    ap.add_argument("--loop-wait", choices=["sleep", "spin"], default="sleep", help="config rates.loop_wait")
     ap.add_argument("--haptic-hz", type=int, default=None, help="default: config's rates.haptic_hz")
     ap.add_argument(
         "--others",
@@ -80,6 +81,7 @@ def main() -> None:
                 "devices.haptic_bus.driver=dynamixel",
                 f"devices.haptic_bus.port={port}",
                 f"devices.haptic_bus.hot_cycle={args.hot_cycle}",
+                f"rates.loop_wait={args.loop_wait}",
                 f"service.control_socket={Path(d) / 'control.sock'}",
             ]
             if args.others == "mock":

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import heapq
 import itertools
+import math
 import selectors
 import time
 from collections.abc import Iterator
@@ -23,7 +24,7 @@ from contextlib import contextmanager
 from typing import Any
 
 
-def realtime_event_loop() -> asyncio.AbstractEventLoop:
+def realtime_event_loop(wait: str = "sleep") -> asyncio.AbstractEventLoop:
     """An event loop for the real clock whose timers are not rounded to whole milliseconds.
 
     asyncio's default selector on Linux is epoll, and CPython's ``EpollSelector.select`` rounds every
@@ -32,8 +33,46 @@ def realtime_event_loop() -> asyncio.AbstractEventLoop:
     this loop, on the shared 2-core project machine). ``select()`` takes its timeout in microseconds.
     Its limits do not bite here: file descriptors must be below FD_SETSIZE (1024; the daemon holds a few
     dozen) and its cost grows with the number of descriptors watched.
+
+    ``wait`` (config ``rates.loop_wait``): ``sleep`` waits in ``select()``; ``spin`` busy-waits instead
+    (:class:`SpinningSelector`), for a core given to the daemon: one core at 100 %, in exchange for
+    timers that wake within microseconds and code that stays in the CPU's caches between ticks.
     """
+    if wait == "spin":
+        return asyncio.SelectorEventLoop(SpinningSelector())
+    if wait != "sleep":
+        raise ValueError(f"realtime_event_loop: wait must be 'sleep' or 'spin', found {wait!r}")
     return asyncio.SelectorEventLoop(selectors.SelectSelector())
+
+
+SPIN_POLL_S = 20e-6
+"""How often a spinning loop polls its file descriptors [s] (``select`` with a zero timeout)."""
+
+
+class SpinningSelector(selectors.SelectSelector):
+    """``select()`` that busy-waits for its timeout instead of sleeping: the descriptors are polled every
+    SPIN_POLL_S, and between polls it spins on ``time.perf_counter`` (no system call: a vDSO read).
+
+    Why (measured on this project's shared VM, bench/autopilot_link.py, alternating runs): a tick that
+    sleeps between runs wakes late by p99 0.7-1.6 ms and runs ~2x slower than in a tight loop (its code
+    and data leave the caches while the CPU idles); spinning, the control task's lateness p99 was
+    0.08-0.48 ms and the phase-locked mocap -> setpoint p99 0.55-1.07 ms against 1.20-1.93 ms. A
+    descriptor that becomes ready is seen within SPIN_POLL_S (plus the loop's own work). Spinning on
+    ``select(0)`` alone, a system call per turn, was worse than sleeping."""
+
+    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        if timeout is not None and timeout <= 0:
+            return super().select(0)
+        clock = time.perf_counter
+        end = math.inf if timeout is None else clock() + timeout
+        while True:
+            ready = super().select(0)
+            now = clock()
+            if ready or now >= end:
+                return ready
+            next_poll = min(now + SPIN_POLL_S, end)
+            while clock() < next_poll:
+                pass
 
 
 class MonotonicClock:

@@ -211,6 +211,7 @@ SCHEMA = Section(
                 "control_sync": choice(CONTROL_SYNC_SOURCES),
                 "control_sync_delay_s": number(nonneg=True),
                 "control_sync_slew": number(open01=True),
+                "loop_wait": choice(("sleep", "spin")),
             }
         ),
         "uam": Section(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import os
 import socket
 import time
@@ -93,7 +94,8 @@ def _run(
 
     wall0 = time.perf_counter()
     try:
-        with asyncio.Runner(loop_factory=None if clock.is_virtual else realtime_event_loop) as runner:
+        loop_factory = None if clock.is_virtual else functools.partial(realtime_event_loop, params.loop_wait)
+        with asyncio.Runner(loop_factory=loop_factory) as runner:
             runner.run(main())
     finally:
         try:

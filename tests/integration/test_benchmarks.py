@@ -20,7 +20,7 @@ CASES = {
     "servo_bus.py": (["--seconds", "0.3"], r"event-loop busy time per tick .* median [\d.]+ us"),
     "autopilot_link.py": (
         ["--duration-s", "0.3", "--rates", "250", "--micro-n", "200"],
-        r"\[peers process\] control\s+250 Hz, sync mocap, mocap\s+250 Hz: "
+        r"\[peers process, loop sleep\] control\s+250 Hz, sync mocap, mocap\s+250 Hz: "
         r"arrival -> wire p50 [\d.]+ ms, p99 [\d.]+ ms",
     ),
 }
