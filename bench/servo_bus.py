@@ -13,7 +13,8 @@ Measures and prints (asserts nothing):
 
 The emulator runs in a child process (its own interpreter and GIL, as real servos are outside teleopd),
 serving a pty with the first-order plant. Usage: ``python bench/servo_bus.py [--seconds S] [--rate-hz N]
-[--sync-read]`` (``--sync-read``: SYNC READ 0x82 instead of FAST SYNC READ).
+[--sync-read] [--loop-wait sleep|spin]`` (``--sync-read``: SYNC READ 0x82 instead of FAST SYNC READ;
+``--loop-wait``: config ``rates.loop_wait``).
 """
 
 from __future__ import annotations
@@ -199,8 +200,9 @@ if __name__ == "__main__":
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--sync-read", action="store_true")
+    ap.add_argument("--loop-wait", choices=["sleep", "spin"], default="sleep", help="config rates.loop_wait")
     a = ap.parse_args()
     print(speed_line("before"))
-    with asyncio.Runner(loop_factory=realtime_event_loop) as runner:  # as `teleopd run`
+    with asyncio.Runner(loop_factory=lambda: realtime_event_loop(a.loop_wait)) as runner:  # as `teleopd run`
         runner.run(main(a.seconds, a.rate_hz, a.sync_read))
     print(speed_line("after"))
