@@ -12,6 +12,7 @@ Run: ``.venv/bin/python bench/natnet_parse.py``
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import functools
 import statistics
@@ -169,6 +170,14 @@ async def latency_figure() -> None:
 
 
 def main() -> None:
+    global CALLS, LATENCY_SAMPLES
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--calls", type=int, default=CALLS, help="calls per timing run")
+    ap.add_argument(
+        "--latency-samples", type=int, default=LATENCY_SAMPLES, help="frames for the latency figure"
+    )
+    args = ap.parse_args()
+    CALLS, LATENCY_SAMPLES = args.calls, args.latency_samples
     parse_figures()
     callback_figure()
     asyncio.run(latency_figure())

@@ -1,6 +1,5 @@
 """The benchmark scripts of ``bench/`` still run and print their figures (short runs; no timing is asserted:
-figures belong to the benchmarks themselves, design rule on benchmarks). All but ``natnet_parse.py``,
-which has no short form (about a minute)."""
+figures belong to the benchmarks themselves, design rule on benchmarks)."""
 
 from __future__ import annotations
 
@@ -15,6 +14,10 @@ BENCH = Path(__file__).resolve().parents[2] / "bench"
 
 CASES = {
     "haptic_loop.py": (["--seconds", "1"], r"haptic task: target 500 Hz, achieved [\d.]+ Hz"),
+    "natnet_parse.py": (
+        ["--calls", "200", "--latency-samples", "50"],
+        r"datagram-to-mailbox latency on loopback \(50 frames\): sendto -> receive callback median \d+ us",
+    ),
     "control_step.py": (["--ticks", "150"], r"full step \(control \+ 1 haptic ticks\)\s+median\s+[\d.]+ us"),
     "sim_speed.py": (["--duration", "0.5"], r"0\.5 s simulated in [\d.]+ s wall .*x[\d.]+ real time"),
     "servo_bus.py": (["--seconds", "0.3"], r"event-loop busy time per tick .* median [\d.]+ us"),
