@@ -20,7 +20,7 @@ rates:
   control_sync: none               # none | mocap: phase-lock the control task's deadlines to mocap arrivals, so a pose is used and its setpoint sent right after it arrives (locks when the mocap rate divides the control rate)
   control_sync_delay_s: 0.0002     # with control_sync mocap: ticks run this long after a pose's arrival [s] (margin for arrival jitter; less than one control period)
   control_sync_slew: 0.005         # with control_sync mocap: largest phase step per pose, as a fraction of the control period (bounds the instantaneous rate change to 0.5 %)
-  loop_wait: sleep                 # sleep | spin: on the real clock, the event loop waits for its next timer in select() (sleep) or busy-waits (spin: one core at 100 %, for a core given to the daemon; timers wake within microseconds)
+  loop_wait: sleep                 # sleep | spin: on the real clock, the event loop waits for its next timer in one select() (sleep) or in 20 us slices (spin: keeps a core busy, for a core given to the daemon; timers wake closer to their deadlines)
 
 uam:
   nominal_mass_kg: 2.5             # m^_t, nominal total mass (Table II)

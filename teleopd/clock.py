@@ -34,9 +34,9 @@ def realtime_event_loop(wait: str = "sleep") -> asyncio.AbstractEventLoop:
     Its limits do not bite here: file descriptors must be below FD_SETSIZE (1024; the daemon holds a few
     dozen) and its cost grows with the number of descriptors watched.
 
-    ``wait`` (config ``rates.loop_wait``): ``sleep`` waits in ``select()``; ``spin`` busy-waits instead
-    (:class:`SpinningSelector`), for a core given to the daemon: one core at 100 %, in exchange for
-    timers that wake within microseconds and code that stays in the CPU's caches between ticks.
+    ``wait`` (config ``rates.loop_wait``): ``sleep`` waits in ``select()`` until the next timer; ``spin``
+    waits in short slices instead (:class:`SpinningSelector`), for a core given to the daemon: the core
+    stays busy, timers wake closer to their deadlines.
     """
     if wait == "spin":
         return asyncio.SelectorEventLoop(SpinningSelector())
@@ -46,33 +46,34 @@ def realtime_event_loop(wait: str = "sleep") -> asyncio.AbstractEventLoop:
 
 
 SPIN_POLL_S = 20e-6
-"""How often a spinning loop polls its file descriptors [s] (``select`` with a zero timeout)."""
+"""The slice a spinning loop waits in ``select`` before it looks at the clock again [s]."""
 
 
 class SpinningSelector(selectors.SelectSelector):
-    """``select()`` that busy-waits for its timeout instead of sleeping: the descriptors are polled every
-    SPIN_POLL_S, and between polls it spins on ``time.perf_counter`` (no system call: a vDSO read).
+    """``select()`` that waits for its timeout in slices of at most SPIN_POLL_S instead of one long wait.
 
-    Why (measured on this project's shared VM, bench/autopilot_link.py, alternating runs): a tick that
-    sleeps between runs wakes late by p99 0.7-1.6 ms and runs ~2x slower than in a tight loop (its code
-    and data leave the caches while the CPU idles); spinning, the control task's lateness p99 was
-    0.08-0.48 ms and the phase-locked mocap -> setpoint p99 0.55-1.07 ms against 1.20-1.93 ms. A
-    descriptor that becomes ready is seen within SPIN_POLL_S (plus the loop's own work). Spinning on
-    ``select(0)`` alone, a system call per turn, was worse than sleeping."""
+    Each slice is a real ``select`` with a timeout, so the GIL is released and the process's other
+    threads run (a pure busy-wait on ``perf_counter`` starved them: a thread's 1 ms sleep returned 7 ms
+    late at p50 and 107 ms at worst; with slices p50 0.06 ms, max 0.5 ms, as with ``sleep``). Measured
+    on this project's shared VM in alternating runs: the loop's timers woke late by p50 0.09 / p99
+    0.16 ms against 0.14 / 0.30-0.42 ms sleeping; the haptic task over the emulated bus p99 0.34-0.40 ms
+    against 0.66-0.93 ms; the phase-locked mocap -> setpoint latency p99 0.72-0.79 ms against
+    0.85-1.03 ms (bench/autopilot_link.py, in-process peers). The per-tick cost of the code did not
+    change (bench/servo_bus.py: the loop's busy time per tick)."""
 
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
         if timeout is not None and timeout <= 0:
             return super().select(0)
         clock = time.perf_counter
         end = math.inf if timeout is None else clock() + timeout
+        poll = super().select
         while True:
-            ready = super().select(0)
-            now = clock()
-            if ready or now >= end:
+            # A real wait of at most SPIN_POLL_S: the GIL is released meanwhile, so the process's other
+            # threads (the recorder's writer, the drivers' workers) run (a pure busy-wait starved them:
+            # a thread's 1 ms sleep then returned 7 ms late at p50, 107 ms at worst).
+            ready = poll(min(SPIN_POLL_S, max(0.0, end - clock())))
+            if ready or clock() >= end:
                 return ready
-            next_poll = min(now + SPIN_POLL_S, end)
-            while clock() < next_poll:
-                pass
 
 
 class MonotonicClock:

@@ -38,13 +38,12 @@ def test_timers_sockets_and_other_threads_wake_the_loop(wait: str) -> None:
 
         rx, _ = await loop.create_datagram_endpoint(Rx, local_addr=("127.0.0.1", 0))
         port = rx.get_extra_info("sockname")[1]
-        sender = threading.Timer(
-            0.02,
-            lambda: socket.socket(socket.AF_INET, socket.SOCK_DGRAM).sendto(b"pose", ("127.0.0.1", port)),
-        )
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sender = threading.Timer(0.02, lambda: tx.sendto(b"pose", ("127.0.0.1", port)))
         sender.start()
         data = await asyncio.wait_for(got, 5.0)
         rx.close()
+        tx.close()
         # a thread's call_soon_threadsafe and run_in_executor wake it too
         woken: asyncio.Future[str] = loop.create_future()
         threading.Timer(0.02, lambda: loop.call_soon_threadsafe(woken.set_result, "woken")).start()
@@ -75,3 +74,33 @@ def test_the_daemon_runs_its_tasks_on_a_spinning_loop(tmp_path) -> None:  # type
     assert result.summary["setpoints_sent"] > 0
     run = read_run(tmp_path / "run.mcap")
     assert len(run.messages["/haptic/state"]) > 100 and len(run.messages["/uam/command"]) > 50
+
+
+def test_a_spinning_wait_is_made_of_real_waits_so_other_threads_get_the_gil(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # (a pure busy-wait held the GIL: a thread's 1 ms sleep came back 7 ms late at p50, 107 ms at worst)
+    import selectors
+
+    from teleopd.clock import SPIN_POLL_S
+
+    waits: list[float] = []
+    inside_s = [0.0]
+    real = selectors.SelectSelector.select
+
+    def recording(self, timeout=None):  # type: ignore[no-untyped-def]
+        waits.append(timeout)
+        t = time.perf_counter()
+        try:
+            return real(self, timeout)
+        finally:
+            inside_s[0] += time.perf_counter() - t
+
+    monkeypatch.setattr(selectors.SelectSelector, "select", recording)
+    sel = SpinningSelector()
+    t0 = time.perf_counter()
+    assert sel.select(0.005) == []
+    total = time.perf_counter() - t0
+    sel.close()
+    assert total >= 0.005
+    # every slice is a real wait with a timeout (the GIL released), and the time is spent in them
+    assert waits and all(w is not None and 0 < w <= SPIN_POLL_S for w in waits[:-1]), waits[:5]
+    assert inside_s[0] >= 0.5 * total, (inside_s[0], total)
