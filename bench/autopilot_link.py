@@ -42,6 +42,7 @@ import struct
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -92,42 +93,28 @@ def _q(xs: list[float], p: int) -> float:
 
 
 PEERS_SCRIPT = """
-import asyncio, json, struct, sys, time
-from drivers.emulators.px4 import Px4Emulator
+import asyncio, json, sys
+sys.path.insert(0, sys.argv[1])
+from autopilot_link import _Peers
 from teleopd.clock import MonotonicClock, realtime_event_loop
 
 async def main(target_port, mocap_port, mocap_hz):
-    clock = MonotonicClock()
-    emu = Px4Emulator(clock, None, target=("127.0.0.1", target_port))
-    await emu.start()
-    loop = asyncio.get_running_loop()
-    peer = ("127.0.0.1", mocap_port)
-    tx, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=peer)
-    packet = struct.Struct("<Iddd")
-
-    async def mocap():
-        seq, t = 0, clock.now()
-        while True:
-            tx.sendto(packet.pack(seq, 0.0, 0.0, 1.0))
-            seq += 1
-            t += 1.0 / mocap_hz
-            await clock.sleep_until(t)
-
-    task = asyncio.create_task(mocap())
+    peers = _Peers("in-process", MonotonicClock(), target_port, mocap_port, mocap_hz)
+    await peers.start()
     print(json.dumps({"ready": True}), flush=True)
     reader = asyncio.StreamReader()
+    loop = asyncio.get_running_loop()
     await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
-    while (line := (await reader.readline()).strip()) == b"mark":
-        print(json.dumps({"t": time.monotonic(), "n": emu.setpoints_received}), flush=True)
-    task.cancel()
-    tx.close()
-    await emu.stop()
+    while (await reader.readline()).strip() == b"mark":
+        t, n = await peers.mark()
+        print(json.dumps({"t": t, "n": n}), flush=True)
+    await peers.stop()
 
 with asyncio.Runner(loop_factory=realtime_event_loop) as runner:
-    runner.run(main(int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])))
+    runner.run(main(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])))
 """
-"""``--peers process``: the PX4 emulator and the mocap source in a child process of their own (as the
-Pixhawk and the mocap PC are other machines); on ``mark`` it prints its clock and setpoint count."""
+"""``--peers process``: :class:`_Peers` ``in-process`` run in a child process of its own (as the Pixhawk
+and the mocap PC are other machines); on ``mark`` it prints its clock and setpoint count."""
 
 
 class _Peers:
@@ -150,6 +137,7 @@ class _Peers:
                 sys.executable,
                 "-c",
                 PEERS_SCRIPT,
+                str(Path(__file__).resolve().parent),
                 *map(str, self._args),
                 stdin=asyncio.subprocess.PIPE,
                 stdout=asyncio.subprocess.PIPE,
