@@ -413,8 +413,12 @@ class Px4Emulator:
                 "LOCAL_POSITION_NED", local_position_rate_hz, self._local_position
             ),
         }
-        self._timesync_stream = _Stream("TIMESYNC", timesync_rate_hz, self._timesync_request)
-        """The emulator's own TIMESYNC requests (not a stream: SET_MESSAGE_INTERVAL does not reach it)."""
+        self._periodic = [
+            *self._streams.values(),
+            _Stream("TIMESYNC", timesync_rate_hz, self._timesync_request),
+        ]
+        """Everything sent on deadlines: the streams, and the emulator's own TIMESYNC requests (not a
+        stream: SET_MESSAGE_INTERVAL does not reach it)."""
         self._timesync: TimesyncEstimate | None = None
         self._control_period_s = 1.0 / CONTROL_RATE_HZ
         self._control_next_s = math.inf
@@ -488,7 +492,7 @@ class Px4Emulator:
         now = self._clock.now()
         self._boot_s = now
         self._control_next_s = now
-        for stream in self._periodic():
+        for stream in self._periodic:
             stream.set_rate(stream.rate_hz, now)
         self._task = asyncio.create_task(self._run(), name="px4-emulator")
         _log.info("px4_emulator_started", listen=self.address, target=self._target, mode=self.mode)
@@ -607,7 +611,7 @@ class Px4Emulator:
 
     async def _run(self) -> None:
         while True:
-            due = min(self._control_next_s, *(s.next_s for s in self._periodic()))
+            due = min(self._control_next_s, *(s.next_s for s in self._periodic))
             await self._clock.sleep_until(due)
             now = self._clock.now()
             try:
@@ -615,7 +619,7 @@ class Px4Emulator:
                 if self._control_next_s <= now:
                     self._control_step(now)
                     self._control_next_s = _next_deadline(self._control_next_s, self._control_period_s, now)
-                for stream in self._periodic():
+                for stream in self._periodic:
                     if stream.next_s <= now:
                         self._send(stream.build(now))
                         stream.advance(now)
@@ -623,12 +627,9 @@ class Px4Emulator:
                 self.counters["handler_errors"] += 1
                 self._log.warning("px4_emulator_tick_failed", error=repr(exc))
                 self._control_next_s = now + self._control_period_s
-                for stream in self._periodic():
+                for stream in self._periodic:
                     if stream.next_s <= now:
                         stream.advance(now)
-
-    def _periodic(self) -> list[_Stream]:
-        return [*self._streams.values(), self._timesync_stream]
 
     def _control_step(self, now: float) -> None:
         """Commander (failsafe, auto-disarm), then whatever the mode flies."""
@@ -1081,8 +1082,7 @@ class Px4Emulator:
             self.counters["timesync_bad_answers"] += 1
             return
         self.counters["timesync_replies"] += 1
-        now_ns = int(max(0.0, now - self._boot_s) * 1e9)
-        self._send(self._tx.timesync_encode(now_ns, int(msg.ts1)))
+        self._send(self._tx.timesync_encode(self._boot_ns(now), int(msg.ts1)))
 
     def _on_odometry(self, msg: Any, now: float) -> None:
         estimator = int(msg.estimator_type)
