@@ -454,6 +454,9 @@ class HapticCore:
             raise ValueError(f"HapticCore start_rad: found {start_rad!r}, expected 4 finite joint angles")
         self.homing = bool(np.max(np.abs(start - self.theta0_rad)) > params.homing_tolerance_rad)
         """True while the device is driven to theta_H,0 (see the class docstring)."""
+        self.homing_ended_by: str | None = None
+        """Why homing ended: ``"home"`` (every joint within the tolerance) or ``"phase transition"``;
+        None while homing or when there was none."""
         m0, _, _ = model.dynamics(start, np.asarray(theta_dot0_rad_s, dtype=np.float64))
         obs = torque_observer_init(m0, np.asarray(theta_dot0_rad_s, dtype=np.float64))
         # Eq. (13)'s state as floats: integral, momentum0, tau_hat, previous known rate (None at first).
@@ -524,6 +527,7 @@ class HapticCore:
         if homing and max(abs(a - b) for a, b in zip(th, self._theta0_l, strict=True)) <= tol:
             # Home: nominal starts from where the device is, as after a recovery (item 15).
             self.homing = homing = False
+            self.homing_ended_by = "home"
             self._adm_d = list(th)
             self._adm_w = [0.0, 0.0, 0.0, 0.0]
         if homing or self._phase is Phase.RECOVERY:
@@ -596,7 +600,9 @@ class HapticCore:
     def _on_transition(self, x: HapticInputs) -> None:
         self._epoch = x.phase_epoch
         self._phase = x.phase
-        self.homing = False
+        if self.homing:
+            self.homing = False
+            self.homing_ended_by = "phase transition"
         if x.phase is Phase.RECOVERY:
             # Hold the gripper at theta_g(t_e) so the UAM keeps holding the object (item 14).
             self._grip = (float(x.gripper_rad), 0.0)

@@ -441,14 +441,15 @@ class Daemon:
                 self._haptic_box = _HapticMailbox(r.stamp_s, out.p_h_m, gripper_rad)
                 if self._homing_since_s is not None:
                     core = self._haptic_core
-                    error = float(np.max(np.abs(theta - core.theta0_rad)))
-                    if error <= p.haptic.homing_tolerance_rad:
-                        _log.info("haptic_homed", took_s=round(now - self._homing_since_s, 3))
+                    took_s = round(now - self._homing_since_s, 3)
+                    if core.homing_ended_by == "home":
+                        _log.info("haptic_homed", took_s=took_s)
                     else:  # a phase transition ended it (recovery drives the device home by itself)
+                        error = float(np.max(np.abs(theta - core.theta0_rad)))
                         _log.info(
                             "haptic_homing_ended",
-                            took_s=round(now - self._homing_since_s, 3),
-                            reason="phase transition",
+                            took_s=took_s,
+                            reason=core.homing_ended_by,
                             joint_error_max_rad=round(error, 4),
                         )
                     self._homing_since_s = None

@@ -928,10 +928,10 @@ class MavlinkAutopilot:
     def _on_timesync(self, msg: Any, t: float) -> None:
         """Answer the autopilot's TIMESYNC request (``tc1`` 0): ``tc1`` = now in ns on the clock the mocap
         poses' ``time_usec`` is on (the host's CLOCK_MONOTONIC on the real clock), ``ts1`` echoed (fact
-        sheet section 7 [TS]). From these
-        round trips PX4 estimates the offset between the clocks; once that has converged it maps the poses'
-        capture stamps onto its own clock instead of stamping them on arrival. An answer (``tc1`` not 0)
-        is to someone else's request (teleopd sends none) and is ignored."""
+        sheet section 7 [TS]). From these round trips PX4 estimates the offset between the clocks; once
+        that has converged it maps the poses' capture stamps onto its own clock instead of stamping them
+        on arrival. An answer (``tc1`` not 0) is to someone else's request (teleopd sends none) and is
+        ignored."""
         try:
             tc1, ts1 = int(msg.tc1), int(msg.ts1)
         except (TypeError, ValueError, OverflowError):

@@ -189,7 +189,7 @@ def test_a_device_away_from_its_calibrated_home_is_driven_home_first(params: Run
     slowest = float(np.min(np.diag(params.haptic.recovery.k_recovery)))
     assert ticks * DT_H < 1.5 * np.log(np.max(np.abs(START)) / tol) / slowest + 0.1
     assert np.max(np.abs(theta - home)) <= tol + 0.01
-    assert not core.homing
+    assert not core.homing and core.homing_ended_by == "home"
     # then nominal starts from where the device is: its displacement is that small remainder
     assert np.linalg.norm(out.p_h_m) < 0.01
     later, _, _ = drive(core, theta, Phase.NOMINAL, 0, 10, t)
@@ -199,7 +199,7 @@ def test_a_device_away_from_its_calibrated_home_is_driven_home_first(params: Run
 def test_a_device_already_at_its_calibrated_home_is_not_homed(params: RuntimeParams) -> None:
     near = np.full(4, 0.5 * params.haptic.homing_tolerance_rad)
     core = HapticCore(params.model, params.haptic, np.zeros(4), np.zeros(4), 0.0, start_rad=near)
-    assert not core.homing
+    assert not core.homing and core.homing_ended_by is None
     out = core.step(hin(0.0, near, Phase.NOMINAL, 0, gripper=0.0), DT_H)
     assert not out.homing
 
@@ -209,6 +209,7 @@ def test_a_recovery_during_homing_ends_homing(params: RuntimeParams) -> None:
     core.step(hin(0.0, START, Phase.NOMINAL, 0, gripper=0.0), DT_H)
     out = core.step(hin(DT_H, START, Phase.RECOVERY, 1, gripper=0.0), DT_H)
     assert not out.homing and not core.homing
+    assert core.homing_ended_by == "phase transition"
 
 
 def test_an_invalid_reading_while_homing_holds_the_goal_and_stays_homing(params: RuntimeParams) -> None:
