@@ -1,6 +1,6 @@
-"""``rates.loop_wait: spin``: the real-clock event loop busy-waits instead of sleeping in select(); it must
-still be a complete event loop: timers, sockets, wake-ups from other threads (no timing is asserted
-here beyond "not early": bench/autopilot_link.py measures)."""
+"""``rates.loop_wait: spin``: the real-clock event loop waits in short select() slices instead of one long
+wait; it must still be a complete event loop: timers, sockets, wake-ups from other threads (no timing is
+asserted here beyond "not early": bench/autopilot_link.py measures)."""
 
 from __future__ import annotations
 
