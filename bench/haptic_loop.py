@@ -91,7 +91,12 @@ def main() -> None:
             result = run_daemon(overrides=overrides, out=out, duration_s=args.seconds)
             run = read_run(out)
         timing: dict[str, Any] = result.summary["tasks"]["haptic"]
-        states = run.messages["/haptic/state"]
+        states = run.messages.get("/haptic/state", [])
+        if len(states) < 2:
+            raise SystemExit(
+                f"the haptic task recorded {len(states)} state(s) in {args.seconds} s: no rate to measure "
+                f"(task summary {json.dumps(timing)}); run longer (--seconds) or see the daemon's log above"
+            )
         span = states[-1]["t"] - states[0]["t"]
         devices = [m["devices"]["haptic_bus"]["state"] for m in run.messages["/diagnostics/devices"]]
         print(

@@ -86,7 +86,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the daemon in the foreground on the real clock until SIGINT/SIGTERM")
     p.add_argument("--out", type=Path, default=None, metavar="RUN.mcap", help="recording path")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated world (sim devices)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop S seconds after the tasks start (the devices opened)",
+    )
     _add_config_args(p)
 
     p = sub.add_parser("report", help="the metrics of a recording (the paper's Table III)")

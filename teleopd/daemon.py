@@ -308,7 +308,11 @@ class Daemon:
 
     # -- the run ------------------------------------------------------------------------------
     async def run(self, duration_s: float | None = None) -> None:
-        """Open the devices, run the tasks until stopped (or ``duration_s``), shut down safely."""
+        """Open the devices, run the tasks until stopped (or for ``duration_s``), shut down safely.
+
+        ``duration_s`` counts from the moment the tasks start, so the time opening the devices takes (a
+        real bus's scan, a slow machine) does not eat into it; on the virtual clock opening takes no
+        time and a scenario's duration is its simulated time."""
         try:
             for dev in (self.dev.haptic_bus, self.dev.arm_bus, self.dev.autopilot, self.dev.mocap):
                 await dev.open()
@@ -338,7 +342,7 @@ class Daemon:
             async with asyncio.TaskGroup() as tg:
                 tasks = [tg.create_task(self._mocap_loop(), name="task:mocap")]
                 if duration_s is not None:
-                    tasks.append(tg.create_task(self._stop_at(duration_s), name="stop-at"))
+                    tasks.append(tg.create_task(self._stop_at(self._started_s + duration_s), name="stop-at"))
                 tasks += self.scheduler.start(tg)
                 await self._stop.wait()
                 for t in tasks:

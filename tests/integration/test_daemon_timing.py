@@ -67,3 +67,37 @@ def test_haptic_steps_cover_the_skipped_periods_up_to_the_bound(
     assert before == [period] * len(before), "one period a tick while the bus keeps up"
     assert after == pytest.approx([expected_periods * period] * len(after))
     assert expected_periods <= daemon_module.MAX_PERIODS_PER_TICK
+
+
+class SlowOpenBus(StaticServoBus):
+    """A haptic bus whose open takes ``open_s`` of (virtual) time, as a real bus's scan does."""
+
+    def __init__(self, clock: VirtualClock, open_s: float) -> None:
+        super().__init__("haptic_bus", clock, np.zeros(5))
+        self.clock = clock
+        self.open_s = open_s
+        self.ticks_at_s: list[float] = []
+
+    async def open(self) -> None:
+        with self.clock.participant():
+            await self.clock.sleep_until(self.clock.now() + self.open_s)
+        await super().open()
+
+    async def read(self) -> ServoReading:
+        self.ticks_at_s.append(self.clock.now())
+        return await super().read()
+
+
+def test_the_run_duration_counts_from_the_start_of_the_tasks_not_from_opening_the_devices() -> None:
+    clock = VirtualClock()
+    params = load_params([], ["devices.haptic_bus.driver=mock"])
+    bus = SlowOpenBus(clock, open_s=2.0)
+    devices = Devices(
+        haptic_bus=bus,
+        arm_bus=StaticServoBus("arm_bus", clock, np.zeros(3)),
+        autopilot=StaticAutopilot(clock),
+        mocap=StaticMocap(clock, np.array([0.0, 0.0, 1.0])),
+    )
+    asyncio.run(daemon_module.Daemon(params, devices, clock, NullRecorder()).run(0.5))
+    assert bus.ticks_at_s[0] == pytest.approx(2.0, abs=0.01)
+    assert bus.ticks_at_s[-1] - bus.ticks_at_s[0] == pytest.approx(0.5, abs=2.0 / params.haptic_hz)
