@@ -276,6 +276,12 @@ async def measure(
         rx.close()
         await ap.close()
         await peers.stop()
+    if len(to_wire_s) < 2 or len(tick_s) < 2:
+        raise SystemExit(
+            f"control {control_hz} Hz, sync {sync}: {len(to_wire_s)} sample(s) reached the wire and "
+            f"{len(tick_s)} tick(s) were timed in {duration_s} s: nothing to take percentiles of; run longer "
+            "(--duration-s) or check that the peers started (their output above)"
+        )
     rate = (n1 - n0) / (t1 - t0)
     stats = next(s for s in scheduler.statistics() if s.name == "control")
     return {

@@ -20,12 +20,22 @@ from teleopd.core import ControlCore, ControlInputs, HapticCore, HapticInputs
 from teleopd.phase import Phase
 from teleopd.wiring import build_params
 
+WARM_UP_TICKS = 100
+"""Ticks run before timing starts (caches, the detector's and observers' first steps)."""
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--haptic-per-control", type=int, default=1)
     args = ap.parse_args()
+    if args.ticks < WARM_UP_TICKS + 2:
+        ap.error(
+            f"--ticks: found {args.ticks}, expected at least {WARM_UP_TICKS + 2} "
+            f"(the first {WARM_UP_TICKS} are warm-up)"
+        )
+    if args.haptic_per_control < 0:
+        ap.error(f"--haptic-per-control: found {args.haptic_per_control}, expected 0 or more")
     params = build_params(load_raw())
     dt_c = 1.0 / params.control_hz
     dt_h = 1.0 / params.haptic_hz
@@ -72,7 +82,7 @@ def main() -> None:
         for hx in haptic_inputs:
             hap.step(hx, dt_h)
         t2 = time.perf_counter_ns()
-        if k >= 100:  # skip warm-up
+        if k >= WARM_UP_TICKS:
             times_ctrl.append((t1 - t0) / 1e3)
             times_all.append((t2 - t0) / 1e3)
 

@@ -538,8 +538,9 @@ class DynamixelBus:
         self._torque_off_packet = wire.sync_write_packet(
             torque.address, torque.size, [(sid, 0) for sid in self._ids]
         )
-        """Torque Enable = 0 for every servo in one SYNC WRITE (the same bytes as _broadcast_torque_off):
-        what a close that the worker does not finish sends from the loop itself."""
+        """Torque Enable = 0 for every servo in one SYNC WRITE (the same bytes as _broadcast_torque_off
+        sends through the SDK: tests/unit/test_dynamixel_wire.py): what a close that the worker does not
+        finish sends from the loop itself."""
         # Worker-only state:
         self._use_fast = False
         self._fast_ok_last = True

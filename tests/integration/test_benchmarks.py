@@ -41,3 +41,11 @@ def test_the_benchmark_runs_and_prints_its_figures_and_the_host_speed(script: st
         r"host speed \((before|after)\): 1 M-iteration Python loop in \d+ ms; a 1 ms sleep", done.stdout
     )
     assert speeds == ["before", "after"], done.stdout[-2000:]
+
+
+def test_a_benchmark_given_too_few_ticks_says_which_argument_and_the_least_it_takes() -> None:
+    done = subprocess.run(
+        [sys.executable, str(BENCH / "control_step.py"), "--ticks", "5"], capture_output=True, text=True
+    )
+    assert done.returncode == 2
+    assert "--ticks: found 5, expected at least 102" in done.stderr

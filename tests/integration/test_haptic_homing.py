@@ -4,6 +4,8 @@ the UAM (teleopd.core.HapticCore, homing), on the virtual clock with in-process 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,6 +15,8 @@ from recorders import MemoryRecorder
 from drivers.mock.static import StaticAutopilot, StaticMocap, StaticServoBus
 from teleopd import daemon as daemon_module
 from teleopd.clock import VirtualClock
+from teleopd.core import ControlCore
+from teleopd.phase import Phase
 from teleopd.wiring import Devices, load_params
 
 START_RAD = np.array([0.2, -0.15, 0.1, 0.05, 0.3])
@@ -129,4 +133,33 @@ def test_the_slow_homing_warning_stops_once_the_device_is_home() -> None:
         daemon, _ = fly(4.0, HOME_RAD, HeldThenFreedServoBus, ("haptic.homing_warn_after_s=1.0",))
     events = [e["event"] for e in logs if e["event"] in ("haptic_homing_slow", "haptic_homed")]
     assert events == ["haptic_homing_slow", "haptic_homed"]
+    assert daemon.status()["haptic_homing"] is False
+
+
+def test_a_phase_transition_during_homing_ends_it_and_the_log_says_so_with_the_joints_error(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Given a device held away from its calibrated home, and the control loop entering recovery at 0.5 s
+    # (a detection: here forced on the control core's outputs, as the haptic task sees them)
+    real_step = ControlCore.step
+
+    def step_into_recovery_at_half_a_second(self: ControlCore, x: Any, dt_s: float) -> Any:
+        out = real_step(self, x, dt_s)
+        if x.t_s < 0.5:
+            return out
+        ps = dataclasses.replace(out.phase_state, phase=Phase.RECOVERY, epoch=1)
+        return dataclasses.replace(out, phase=Phase.RECOVERY, phase_state=ps)
+
+    monkeypatch.setattr(ControlCore, "step", step_into_recovery_at_half_a_second)
+    with structlog.testing.capture_logs() as logs:
+        daemon, rec = fly(1.0, HOME_RAD, HeldServoBus)
+    # then homing ends at the transition (recovery drives the device home by itself) and the log says why
+    # and how far from home the device was
+    ended = [e for e in logs if e["event"] in ("haptic_homing_ended", "haptic_homed")]
+    assert [e["event"] for e in ended] == ["haptic_homing_ended"]
+    assert ended[0]["reason"] == "phase transition"
+    assert ended[0]["took_s"] == pytest.approx(0.5, abs=0.02)
+    assert ended[0]["joint_error_max_rad"] == pytest.approx(float(np.max(np.abs(START_RAD[:4]))), abs=1e-4)
+    states = rec.messages["/haptic/state"]
+    assert states[0]["homing"] and not states[-1]["homing"]
     assert daemon.status()["haptic_homing"] is False

@@ -78,6 +78,17 @@ def test_goal_writes_are_the_sdks_bytes_including_byte_stuffing(raws: list[int])
     assert wire.sync_write_packet(116, 4, values) == expected
 
 
+@pytest.mark.parametrize("ids", [[1], [1, 2, 3], [1, 2, 3, 4, 5]])
+def test_the_torque_off_write_the_loop_sends_itself_is_the_sdks_bytes(ids: list[int]) -> None:
+    # Torque Enable (address 64, 1 byte) = 0 for every servo: what the driver sends through the SDK on
+    # close, and, when the worker cannot finish a close, from the event loop as prebuilt bytes
+    params: list[int] = []
+    for sid in ids:
+        params += (sid, 0)
+    expected = sdk_bytes("syncWriteTxOnly", 64, 1, params, len(params))
+    assert wire.sync_write_packet(64, 1, [(sid, 0) for sid in ids]) == expected
+
+
 def test_a_goal_that_contains_the_header_pattern_is_stuffed() -> None:
     # given a raw goal whose bytes are FF FF FD: the sender must insert an FD (fact sheet section 4)
     packet = wire.sync_write_packet(116, 4, [(1, 0x00FDFFFF)])
