@@ -35,12 +35,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
 import socket
 import statistics
 import struct
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -75,11 +77,16 @@ class _MocapEndpoint(asyncio.DatagramProtocol):
     def __init__(self, clock: MonotonicClock) -> None:
         self.clock = clock
         self.latest: _Sample | None = None
+        self.on_arrival: Callable[[], None] | None = None
+        """Called after each sample (the daemon's mocap task tells its scheduler: a control tick may
+        wait for the pose, rates.control_sync_wait_s)."""
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         arrival = self.clock.now()
         seq, x, y, z = MOCAP_PACKET.unpack(data)
         self.latest = _Sample(seq, arrival, np.array([x, y, z]))
+        if self.on_arrival is not None:
+            self.on_arrival()
 
 
 def _free_udp_port() -> int:
@@ -196,10 +203,16 @@ class _Peers:
 
 
 async def measure(
-    control_hz: int, duration_s: float, mocap_hz: float, sync: str, peers_where: str
+    control_hz: int,
+    duration_s: float,
+    mocap_hz: float,
+    sync: str,
+    peers_where: str,
+    sync_wait_s: float | None = None,
 ) -> dict[str, float]:
     clock = MonotonicClock()
     params = build_params(load_raw())
+    wait_s = params.control_sync_wait_s if sync_wait_s is None else sync_wait_s
     port = _free_udp_port()
     loop = asyncio.get_running_loop()
     mocap = _MocapEndpoint(clock)
@@ -262,7 +275,10 @@ async def measure(
         priority=1,
         phase_ref=phase_ref if sync == "mocap" else None,
         max_slew=params.control_sync_slew,
+        ref_wait_s=wait_s if sync == "mocap" else 0.0,
     )
+    if sync == "mocap":
+        mocap.on_arrival = functools.partial(scheduler.reference_arrived, "control")
     try:
         async with asyncio.TaskGroup() as tg:
             tasks = scheduler.start(tg)
@@ -295,6 +311,8 @@ async def measure(
         "overruns": stats.overruns,
         "lateness_p99_ms": 1e3 * stats.lateness_p99_s,
         "samples": len(to_wire_s),
+        "ref_waits": stats.ref_waits,
+        "ref_wait_timeouts": stats.ref_wait_timeouts,
     }
 
 
@@ -357,6 +375,12 @@ def main() -> None:
         help="the PX4 emulator and the mocap source in a child process (default: as on the vehicle, where "
         "they are other machines) or in the benchmark's own loop",
     )
+    ap.add_argument(
+        "--sync-wait-s",
+        type=float,
+        default=None,
+        help="with sync mocap: rates.control_sync_wait_s (default: config's; 0: ticks never wait for a pose)",
+    )
     args = ap.parse_args()
     if args.micro_n > 0:
         m = asyncio.run(micro(args.micro_n))
@@ -367,7 +391,7 @@ def main() -> None:
     for rate in args.rates:
         for sync, mocap_hz in (("none", args.mocap_hz), ("mocap", float(rate)), ("mocap", args.mocap_hz)):
             with asyncio.Runner(loop_factory=lambda: realtime_event_loop(args.loop_wait)) as runner:
-                r = runner.run(measure(rate, args.duration_s, mocap_hz, sync, args.peers))
+                r = runner.run(measure(rate, args.duration_s, mocap_hz, sync, args.peers, args.sync_wait_s))
             print(
                 f"[peers {args.peers}, loop {args.loop_wait}] "
                 f"control {r['control_hz']:4.0f} Hz, sync {sync:5s}, "
@@ -377,6 +401,12 @@ def main() -> None:
                 f"tick -> wire p50 {r['tick_p50_ms']:.3f} ms, p99 {r['tick_p99_ms']:.3f} ms; "
                 f"setpoint rate {r['rate_hz']:.1f} Hz ({r['rate_error_pct']:+.2f} %), overruns "
                 f"{r['overruns']:.0f}, tick lateness p99 {r['lateness_p99_ms']:.3f} ms"
+                + (
+                    f"; waited for a late pose {r['ref_waits']:.0f} times ({r['ref_wait_timeouts']:.0f} "
+                    "timed out)"
+                    if sync == "mocap"
+                    else ""
+                )
             )
 
 

@@ -98,6 +98,29 @@ class MonotonicClock:
         delay = t_s - self.now()
         await asyncio.sleep(delay if delay > 0 else 0)
 
+    async def wait_until(self, fut: asyncio.Future[Any], t_s: float, priority: int = 0) -> bool:
+        """Wait until ``fut`` is done or the clock reaches ``t_s``, whichever comes first; True when
+        ``fut`` is done. ``fut`` is not cancelled on the timeout (its owner still completes it)."""
+        if fut.done():
+            return True
+        delay = t_s - self.now()
+        if delay <= 0:
+            return False
+        loop = asyncio.get_running_loop()
+        wake: asyncio.Future[None] = loop.create_future()
+        timer = loop.call_later(delay, _resolve, wake)
+
+        def woken_by_fut(_: asyncio.Future[Any]) -> None:
+            _resolve(wake)
+
+        fut.add_done_callback(woken_by_fut)
+        try:
+            await wake
+        finally:
+            timer.cancel()
+            fut.remove_done_callback(woken_by_fut)
+        return fut.done()
+
     @contextmanager
     def participant(self) -> Iterator[None]:
         """No-op on the real clock (kept so tasks are written once for both clocks)."""
@@ -206,6 +229,42 @@ class VirtualClock:
                 self._sleeping -= 1
             raise
 
+    async def wait_until(self, fut: asyncio.Future[Any], t_s: float, priority: int = 0) -> bool:
+        """Wait until ``fut`` is done or the virtual time reaches ``t_s``, whichever comes first; True when
+        ``fut`` is done (completed by another participant meanwhile). The caller counts as sleeping until
+        then, so time may jump to ``t_s`` when nothing else is due first."""
+        if fut.done():
+            return True
+        if t_s <= self._now:
+            await asyncio.sleep(0)
+            return fut.done()
+        loop = asyncio.get_running_loop()
+        self._self_jumps = 0
+        wake: asyncio.Future[None] = loop.create_future()
+        heapq.heappush(self._heap, (t_s, priority, next(self._seq), wake))
+        self._sleeping += 1
+
+        def woken_by_fut(_: asyncio.Future[Any]) -> None:
+            # Completed before t_s: wake now and uncount the sleeper (its heap entry is skipped as done).
+            if not wake.done():
+                wake.set_result(None)
+                self._sleeping -= 1
+
+        fut.add_done_callback(woken_by_fut)
+        try:
+            self._maybe_jump()
+            await wake
+        except asyncio.CancelledError:
+            if not wake.done():
+                wake.cancel()
+                self._sleeping -= 1
+            elif wake.cancelled():
+                self._sleeping -= 1
+            raise
+        finally:
+            fut.remove_done_callback(woken_by_fut)
+        return fut.done()
+
     def _maybe_jump(self) -> None:
         # Deferred by one loop iteration, so tasks that are already runnable (e.g. just created
         # and about to register as participants) run before time moves.
@@ -238,6 +297,11 @@ class VirtualClock:
         if dt_s < 0:
             raise ValueError("VirtualClock.advance: dt_s must be >= 0 (time never goes backwards)")
         self._now += dt_s
+
+
+def _resolve(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
 
 
 def _current_task() -> asyncio.Task[Any] | None:

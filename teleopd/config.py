@@ -211,6 +211,7 @@ SCHEMA = Section(
                 "control_sync": choice(CONTROL_SYNC_SOURCES),
                 "control_sync_delay_s": number(nonneg=True),
                 "control_sync_slew": number(open01=True),
+                "control_sync_wait_s": number(nonneg=True),
                 "loop_wait": choice(("sleep", "spin")),
             }
         ),
@@ -548,6 +549,11 @@ def _check_sync(v: Mapping[str, Any], src: Callable[[str], str], problems: list[
         problems.append(
             f"{src('rates.control_sync_delay_s')}: rates.control_sync_delay_s: found "
             f"{rates['control_sync_delay_s']}, expected less than one control period ({period_s:g} s)"
+        )
+    if rates["control_sync_wait_s"] >= period_s:
+        problems.append(
+            f"{src('rates.control_sync_wait_s')}: rates.control_sync_wait_s: found "
+            f"{rates['control_sync_wait_s']}, expected less than one control period ({period_s:g} s)"
         )
 
 

@@ -329,6 +329,7 @@ class Daemon:
                 phase_ref=self._mocap_phase_ref if p.control_sync == "mocap" else None,
                 max_slew=p.control_sync_slew,
                 phase_s=stagger,
+                ref_wait_s=p.control_sync_wait_s if p.control_sync == "mocap" else 0.0,
             )
             self.scheduler.add("arm_bus", p.arm_bus_hz, self._tick_arm, priority=2, phase_s=stagger)
             self.scheduler.add("status", p.status_hz, self._tick_status, priority=3, phase_s=stagger)
@@ -378,6 +379,7 @@ class Daemon:
     async def _mocap_loop(self) -> None:
         with self.clock.participant():
             send_to_autopilot = self.dev.autopilot.send_mocap_pose
+            synced = self.p.control_sync == "mocap"
             while True:
                 pose: MocapPose = await self.dev.mocap.wait_pose()
                 send_to_autopilot(pose)  # EKF2's external vision (the driver drops invalid poses)
@@ -386,6 +388,8 @@ class Daemon:
                     self._mocap = mocap_filter_update(
                         self._mocap, pose.stamp_s, pose.position_m, self.p.mocap_filter
                     )
+                    if synced:
+                        self.scheduler.reference_arrived("control")  # a control tick may wait for it
                 else:
                     self._mocap_rejected += 1
 
@@ -692,6 +696,8 @@ class Daemon:
                         "lateness_max_s": s.lateness_max_s,
                         "overruns": s.overruns,
                         "phase_error_s": s.phase_error_s,
+                        "ref_waits": s.ref_waits,
+                        "ref_wait_timeouts": s.ref_wait_timeouts,
                     }
                     for s in stats
                 },

@@ -7,9 +7,10 @@ returns its last reading marked invalid (and reports it in ``health()``) rather 
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Mapping
 from contextlib import AbstractContextManager
-from typing import Protocol
+from typing import Any, Protocol
 
 from teleopd.messages import (
     AttitudeReading,
@@ -29,6 +30,10 @@ class Clock(Protocol):
     def now(self) -> float: ...
 
     async def sleep_until(self, t_s: float, priority: int = 0) -> None: ...
+
+    async def wait_until(self, fut: asyncio.Future[Any], t_s: float, priority: int = 0) -> bool:
+        """Until ``fut`` is done or ``t_s``, whichever is first; True when ``fut`` is done."""
+        ...
 
     def participant(self) -> AbstractContextManager[None]: ...
 

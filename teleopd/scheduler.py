@@ -15,6 +15,13 @@ Deadlines stay evenly spaced except for those bounded steps, so the rate changes
 rate divides the task rate (a pose every tick or every n-th tick); otherwise the error wraps around and
 the offset only wanders within its bound (no lock, no harm). Pure arithmetic on the injected clock:
 the virtual clock runs it deterministically.
+
+Waiting for the reference (``ref_wait_s``): a phase-locked task whose reference has come at each of
+its last :data:`REF_STREAK` ticks (a stream at the task's rate, locked) and finds at a tick that no new
+one came since the previous tick waits for it, at most ``ref_wait_s`` past its wake-up, before it runs
+the tick: a late event is then used by the tick it was meant for instead of one period later. The
+reference's owner calls :meth:`Scheduler.reference_arrived` when one comes. A stream slower than the
+task (no streak) is never waited for, so its ticks keep their grid.
 """
 
 from __future__ import annotations
@@ -34,6 +41,9 @@ TickFn = Callable[[float], Awaitable[None]]
 PhaseRef = Callable[[], "float | None"]
 """Where a phase-locked task's ticks should fall [s, daemon clock]: the newest reference event plus its
 margin, or None while there is none."""
+
+REF_STREAK = 3
+"""Consecutive ticks that each found a new reference, after which a tick without one waits for it."""
 
 PHASE_GAIN = 0.5
 """Fraction of the phase error corrected per reference event (before the ``max_slew`` bound): a first-
@@ -57,6 +67,10 @@ class TaskStatistics:
     phase_error_s: float | None = None
     """Phase-locked tasks: the latest phase error [s] (reference time minus deadline grid, wrapped to
     half a period; near 0 when locked); None for a task without ``phase_ref``."""
+    ref_waits: int = 0
+    """Ticks that waited for a late reference (``ref_wait_s``), since start."""
+    ref_wait_timeouts: int = 0
+    """Of those, the ones whose reference did not come within ``ref_wait_s`` (ran on the previous one)."""
 
 
 class _TaskState:
@@ -70,6 +84,7 @@ class _TaskState:
         phase_ref: PhaseRef | None,
         max_slew: float,
         offset_s: float,
+        ref_wait_s: float,
     ) -> None:
         self.name = name
         self.rate_hz = rate_hz
@@ -80,6 +95,11 @@ class _TaskState:
         self.offset_s = offset_s
         """The deadline grid's offset from the common start [s]: ``phase_s``, then moved by the phase lock."""
         self.phase_error_s: float | None = None
+        self.ref_wait_s = ref_wait_s
+        self.ref_waiter: asyncio.Future[None] | None = None
+        """Set while a tick waits for its reference; :meth:`Scheduler.reference_arrived` completes it."""
+        self.ref_waits = 0
+        self.ref_wait_timeouts = 0
         # Plain lists (a store costs a fraction of a numpy item store); numpy at statistics() time.
         self.lateness = [0.0] * window
         self.wake_times = [0.0] * window
@@ -94,6 +114,7 @@ class Scheduler:
         self._clock = clock
         self._base_hz = base_hz
         self._tasks: list[_TaskState] = []
+        self._by_name: dict[str, _TaskState] = {}
         self._window = window
         self._t0: float | None = None
 
@@ -107,13 +128,15 @@ class Scheduler:
         phase_ref: PhaseRef | None = None,
         max_slew: float = 0.005,
         phase_s: float = 0.0,
+        ref_wait_s: float = 0.0,
     ) -> None:
         """Register a task; ``rate_hz`` must divide the base rate (validated at config load too).
 
         ``phase_ref``/``max_slew``: phase-lock the task's deadlines to a reference (module docstring);
         ``max_slew`` is the largest step per reference event as a fraction of the period, in (0, 0.5).
         ``phase_s``: the grid's initial offset from the common start [s] (e.g. to put a slow task's
-        ticks between a fast one's), in [0, period)."""
+        ticks between a fast one's), in [0, period). ``ref_wait_s``: with ``phase_ref``, how long a tick may
+        wait for a late reference (module docstring), in [0, one period); 0: never."""
         if rate_hz <= 0 or not math.isclose((self._base_hz / rate_hz) % 1.0, 0.0, abs_tol=1e-9):
             raise ValueError(
                 f"task {name!r}: rate {rate_hz} Hz does not divide the base rate {self._base_hz}"
@@ -122,9 +145,22 @@ class Scheduler:
             raise ValueError(f"task {name!r}: max_slew {max_slew} is not in (0, 0.5)")
         if not 0.0 <= phase_s < 1.0 / rate_hz:
             raise ValueError(f"task {name!r}: phase_s {phase_s} is not in [0, one period)")
-        self._tasks.append(
-            _TaskState(name, rate_hz, tick, priority, self._window, phase_ref, max_slew, phase_s)
+        if not 0.0 <= ref_wait_s < 1.0 / rate_hz:
+            raise ValueError(f"task {name!r}: ref_wait_s {ref_wait_s} is not in [0, one period)")
+        if name in self._by_name:
+            raise ValueError(f"task {name!r}: added twice")
+        task = _TaskState(
+            name, rate_hz, tick, priority, self._window, phase_ref, max_slew, phase_s, ref_wait_s
         )
+        self._tasks.append(task)
+        self._by_name[name] = task
+
+    def reference_arrived(self, name: str) -> None:
+        """A new reference event for task ``name`` (e.g. a pose for the control task): a tick of it that
+        waits for one (``ref_wait_s``) runs now. Cheap; a no-op when nothing waits."""
+        waiter = self._by_name[name].ref_waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
 
     def start(self, tg: asyncio.TaskGroup) -> list[asyncio.Task[None]]:
         """Start every task in ``tg``; all share one start time so their deadlines line up."""
@@ -144,6 +180,9 @@ class Scheduler:
         phase_ref = task.phase_ref
         max_step = task.max_slew * period
         last_ref: float | None = None
+        wait_s = task.ref_wait_s if phase_ref is not None else 0.0
+        used_ref: float | None = None
+        streak = 0
         k = 0
         with clock.participant():
             while True:
@@ -155,6 +194,21 @@ class Scheduler:
                 lateness[i] = late if late > 0.0 else 0.0
                 wake_times[i] = woke
                 task.count += 1
+                if wait_s > 0.0:
+                    assert phase_ref is not None
+                    ref = phase_ref()
+                    if ref is not None and ref == used_ref and streak >= REF_STREAK:
+                        # Locked to a reference at our rate, and this period's has not come yet: wait.
+                        task.ref_waits += 1
+                        waiter = task.ref_waiter = asyncio.get_running_loop().create_future()
+                        try:
+                            if not await clock.wait_until(waiter, woke + wait_s, priority):
+                                task.ref_wait_timeouts += 1
+                        finally:
+                            task.ref_waiter = None
+                        ref = phase_ref()
+                    streak = streak + 1 if ref is not None and ref != used_ref else 0
+                    used_ref = ref
                 await tick(deadline)
                 k += 1
                 if phase_ref is not None:
@@ -183,7 +237,17 @@ class Scheduler:
             if n == 0:
                 out.append(
                     TaskStatistics(
-                        task.name, 0.0, task.rate_hz, 0.0, 0.0, 0.0, task.overruns, 0, task.phase_error_s
+                        task.name,
+                        0.0,
+                        task.rate_hz,
+                        0.0,
+                        0.0,
+                        0.0,
+                        task.overruns,
+                        0,
+                        task.phase_error_s,
+                        task.ref_waits,
+                        task.ref_wait_timeouts,
                     )
                 )
                 continue
@@ -203,6 +267,8 @@ class Scheduler:
                     overruns=task.overruns,
                     ticks=task.count,
                     phase_error_s=task.phase_error_s,
+                    ref_waits=task.ref_waits,
+                    ref_wait_timeouts=task.ref_wait_timeouts,
                 )
             )
         return out

@@ -69,6 +69,8 @@ class RuntimeParams:
     """rates.control_sync: ``none`` or ``mocap`` (phase-lock the control task to pose arrivals)."""
     control_sync_delay_s: float
     control_sync_slew: float
+    control_sync_wait_s: float
+    """rates.control_sync_wait_s: how long a phase-locked control tick may wait for a late pose [s]."""
     loop_wait: str
     """rates.loop_wait: ``sleep`` or ``spin`` (teleopd.clock.realtime_event_loop), on the real clock."""
     recorder_queue_size: int
@@ -191,6 +193,7 @@ def build_params(raw: RawConfig) -> RuntimeParams:
         control_sync=rates["control_sync"],
         control_sync_delay_s=rates["control_sync_delay_s"],
         control_sync_slew=rates["control_sync_slew"],
+        control_sync_wait_s=rates["control_sync_wait_s"],
         loop_wait=rates["loop_wait"],
         recorder_queue_size=v["recorder"]["queue_size"],
         homing_warn_after_s=hap["homing_warn_after_s"],

@@ -195,6 +195,10 @@ TOPIC_SCHEMAS: dict[str, JsonSchema] = {
                             "phase-locked task (rates.control_sync): latest phase error [s]; null otherwise",
                             nullable=True,
                         ),
+                        "ref_waits": integer(
+                            "phase-locked task: ticks that waited for a late pose (rates.control_sync_wait_s)"
+                        ),
+                        "ref_wait_timeouts": integer("of those, the ones whose pose did not come in time"),
                     }
                 ),
                 "per task name",

@@ -96,6 +96,12 @@ def test_set_override_wins_over_files(tmp_path: Path) -> None:
             "less than one control period",
         ),
         ("rates:\n  control_sync_slew: 0\n", "rates.control_sync_slew", "open interval (0, 1)"),
+        (
+            "rates:\n  control_sync_wait_s: 0.004\n",
+            "rates.control_sync_wait_s",
+            "less than one control period",
+        ),
+        ("rates:\n  control_sync_wait_s: -0.001\n", "rates.control_sync_wait_s", "a number >= 0"),
         ("rates:\n  loop_wait: busy\n", "rates.loop_wait", "one of 'sleep', 'spin'"),
         ("mode: fast\n", "mode", "one of 'proposed', 'baseline'"),
         ("devices:\n  mocap: {driver: vicon}\n", "devices.mocap.driver", "expected one of"),

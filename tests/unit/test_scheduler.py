@@ -184,3 +184,110 @@ def test_phase_error_is_the_reference_against_the_nearest_deadline_wrapped_to_ha
     for k in range(-50, 50):
         e = phase_error(0.0003 + k * 0.00137, 0.0, 0.004)
         assert -0.002 <= e < 0.002
+
+
+# ------------------------------------------------------------------------------------------------
+# Waiting for a late reference (rates.control_sync_wait_s)
+# ------------------------------------------------------------------------------------------------
+class Arrivals:
+    """Reference events that really arrive: a participant task that, at each of ``times_s``, makes it the
+    newest event and tells the scheduler (as the daemon's mocap task does with each pose)."""
+
+    def __init__(self, clock: VirtualClock, sched: Scheduler, times_s: list[float], delay_s: float) -> None:
+        self.clock, self.sched, self.times_s, self.delay_s = clock, sched, times_s, delay_s
+        self.latest_s: float | None = None
+
+    def ref(self) -> float | None:
+        return None if self.latest_s is None else self.latest_s + self.delay_s
+
+    async def run(self) -> None:
+        with self.clock.participant():
+            for t in self.times_s:
+                await self.clock.sleep_until(t, priority=50)
+                self.latest_s = t
+                self.sched.reference_arrived("control")
+
+
+def run_with_arrivals(
+    event_times_s: list[float], wait_s: float, t_end_s: float
+) -> tuple[list[tuple[float, float | None]], Scheduler]:
+    """A 250 Hz task locked to ``event_times_s`` (delay 0.3 ms): per tick (its time, the newest event)."""
+    clock = VirtualClock()
+    sched = Scheduler(clock, 500)
+    arrivals = Arrivals(clock, sched, event_times_s, 0.0003)
+    ticks: list[tuple[float, float | None]] = []
+
+    async def tick(deadline: float) -> None:
+        ticks.append((clock.now(), arrivals.latest_s))
+
+    sched.add("control", 250, tick, phase_ref=arrivals.ref, max_slew=0.005, ref_wait_s=wait_s)
+
+    async def main() -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(arrivals.run())
+            await run_for(clock, sched, t_end_s)
+
+    asyncio.run(main())
+    return ticks, sched
+
+
+EVENTS_250HZ = [0.0013 + 0.004 * j for j in range(1000)]
+"""Poses at the task's rate, 1.3 ms off its grid."""
+
+
+def test_a_locked_tick_whose_reference_is_late_waits_for_it_and_runs_when_it_arrives() -> None:
+    # given a task locked to poses at its rate, and one pose (the one due at ~3 s) 0.6 ms late
+    events = list(EVENTS_250HZ)
+    late = min(range(len(events)), key=lambda j: abs(events[j] - 3.0))
+    events[late] += 0.0006
+    ticks, sched = run_with_arrivals(events, 0.0005, 3.5)
+    # then the tick meant for it waited and ran at its arrival, on it (without the wait it would have
+    # run 0.3 ms after the nominal time on the previous pose, and used this one a period later)
+    at = [i for i, (_, newest) in enumerate(ticks) if newest == events[late]]
+    first = ticks[at[0]]
+    assert first[0] == pytest.approx(events[late], abs=1e-9)
+    assert ticks[at[0] - 1][1] == events[late - 1]
+    stats = sched.statistics()[0]
+    assert (stats.ref_waits, stats.ref_wait_timeouts) == (1, 0)
+    # and every other tick ran on a pose that had arrived 0.3 ms before it (give or take the lock's bounded
+    # steps after the late pose: max_slew of a period, 20 us, per pose)
+    others = [t - new for i, (t, new) in enumerate(ticks) if new is not None and t > 2.0 and i != at[0]]
+    assert others and all(abs(d - 0.0003) < 0.00005 for d in others)
+
+
+def test_a_lost_reference_is_waited_for_no_longer_than_ref_wait_s_then_the_tick_runs_on_the_last() -> None:
+    # given a task locked to poses at its rate, and the pose due at ~3 s lost
+    events = list(EVENTS_250HZ)
+    lost = min(range(len(events)), key=lambda j: abs(events[j] - 3.0))
+    del events[lost]
+    ticks, sched = run_with_arrivals(events, 0.0005, 3.5)
+    # then one tick waited 0.5 ms, ran on the previous pose, and the ticks after it do not wait again
+    # until the stream has come back for REF_STREAK ticks
+    stats = sched.statistics()[0]
+    assert (stats.ref_waits, stats.ref_wait_timeouts) == (1, 1)
+    waited = next(
+        i for i, (t, newest) in enumerate(ticks) if newest == events[lost - 1] and t - newest > 0.001
+    )
+    assert ticks[waited][0] - ticks[waited - 1][0] == pytest.approx(0.004 + 0.0005, abs=1e-6)
+    # and the grid itself did not move: the next tick is back on it
+    assert ticks[waited + 1][0] - ticks[waited - 1][0] == pytest.approx(0.008, abs=1e-6)
+
+
+def test_a_reference_slower_than_the_task_is_never_waited_for() -> None:
+    # given 120 Hz poses (no streak of a pose each tick)
+    events = [0.0013 + j / 120 for j in range(500)]
+    ticks, sched = run_with_arrivals(events, 0.0005, 3.0)
+    stats = sched.statistics()[0]
+    assert stats.ref_waits == 0
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(ticks)]
+    assert max(gaps) <= 0.004 * 1.005 + 1e-12
+
+
+def test_ref_wait_s_is_checked_against_the_period() -> None:
+    sched = Scheduler(VirtualClock(), 500)
+
+    async def tick(deadline: float) -> None:
+        pass
+
+    with pytest.raises(ValueError, match=r"ref_wait_s 0\.004 is not in"):
+        sched.add("control", 250, tick, phase_ref=lambda: None, ref_wait_s=0.004)
