@@ -20,7 +20,7 @@ rates:
   control_sync: none               # none | mocap: phase-lock the control task's deadlines to mocap arrivals, so a pose is used and its setpoint sent right after it arrives (locks when the mocap rate divides the control rate)
   control_sync_delay_s: 0.0002     # with control_sync mocap: ticks run this long after a pose's arrival [s] (margin for arrival jitter; less than one control period)
   control_sync_slew: 0.005         # with control_sync mocap: largest phase step per pose, as a fraction of the control period (bounds the instantaneous rate change to 0.5 %)
-  control_sync_wait_s: 0.0005      # with control_sync mocap, once locked to a pose every tick: a tick whose pose has not come yet waits for it this long at most [s] (0: never; less than one control period), so a late pose is used by its own tick instead of the next one
+  control_sync_wait_s: 0.0005      # with control_sync mocap: a tick that finds no new pose while the stream's spacing says one is due within this of its deadline waits for it, until deadline + this at most [s] (0: never; less than one control period), so a late pose is used by its own tick instead of the next one
   loop_wait: sleep                 # sleep | spin: on the real clock, the event loop waits for its next timer in one select() (sleep) or in 20 us slices (spin: keeps a core busy, for a core given to the daemon; timers wake closer to their deadlines)
 
 uam:

@@ -98,28 +98,31 @@ class MonotonicClock:
         delay = t_s - self.now()
         await asyncio.sleep(delay if delay > 0 else 0)
 
-    async def wait_until(self, fut: asyncio.Future[Any], t_s: float, priority: int = 0) -> bool:
-        """Wait until ``fut`` is done or the clock reaches ``t_s``, whichever comes first; True when
-        ``fut`` is done. ``fut`` is not cancelled on the timeout (its owner still completes it)."""
+    async def wait_until(self, fut: asyncio.Future[None], t_s: float, priority: int = 0) -> bool:
+        """Wait for ``fut`` until ``t_s`` at most; True when someone else completed it first.
+
+        ``fut`` is the caller's own, made for this wait: its counterpart completes it with
+        ``set_result(None)`` (when not done); at ``t_s`` the clock completes it itself. It is awaited
+        directly, so the caller resumes in the loop iteration after the completion."""
         if fut.done():
             return True
         delay = t_s - self.now()
         if delay <= 0:
             return False
-        loop = asyncio.get_running_loop()
-        wake: asyncio.Future[None] = loop.create_future()
-        timer = loop.call_later(delay, _resolve, wake)
+        timed_out = False
 
-        def woken_by_fut(_: asyncio.Future[Any]) -> None:
-            _resolve(wake)
+        def on_timeout() -> None:
+            nonlocal timed_out
+            if not fut.done():
+                timed_out = True
+                fut.set_result(None)
 
-        fut.add_done_callback(woken_by_fut)
+        timer = asyncio.get_running_loop().call_later(delay, on_timeout)
         try:
-            await wake
+            await fut
         finally:
             timer.cancel()
-            fut.remove_done_callback(woken_by_fut)
-        return fut.done()
+        return not timed_out
 
     @contextmanager
     def participant(self) -> Iterator[None]:
@@ -162,6 +165,9 @@ class VirtualClock:
         self._members: dict[asyncio.Task[Any], int] = {}
         """Participant tasks (value: nesting depth of :meth:`participant`)."""
         self._self_jumps = 0
+        self._waits: dict[asyncio.Future[None], bool] = {}
+        """Futures of :meth:`wait_until` in progress (value: still counted as sleeping)."""
+        self._timed_out: set[asyncio.Future[None]] = set()
 
     def now(self) -> float:
         return self._now
@@ -229,41 +235,48 @@ class VirtualClock:
                 self._sleeping -= 1
             raise
 
-    async def wait_until(self, fut: asyncio.Future[Any], t_s: float, priority: int = 0) -> bool:
-        """Wait until ``fut`` is done or the virtual time reaches ``t_s``, whichever comes first; True when
-        ``fut`` is done (completed by another participant meanwhile). The caller counts as sleeping until
-        then, so time may jump to ``t_s`` when nothing else is due first."""
+    async def wait_until(self, fut: asyncio.Future[None], t_s: float, priority: int = 0) -> bool:
+        """Wait for ``fut`` until virtual time ``t_s`` at most; True when another task completed it first.
+
+        ``fut`` is the caller's own, made for this wait (see :meth:`MonotonicClock.wait_until`): its
+        counterpart completes it with ``set_result(None)``; at ``t_s`` the clock completes it itself.
+        The caller counts as sleeping until then; a completion by the counterpart uncounts it before time
+        may move again (:meth:`_settle_waits`), so time never jumps past the moment it was woken."""
         if fut.done():
             return True
         if t_s <= self._now:
             await asyncio.sleep(0)
             return fut.done()
-        loop = asyncio.get_running_loop()
         self._self_jumps = 0
-        wake: asyncio.Future[None] = loop.create_future()
-        heapq.heappush(self._heap, (t_s, priority, next(self._seq), wake))
+        heapq.heappush(self._heap, (t_s, priority, next(self._seq), fut))
         self._sleeping += 1
-
-        def woken_by_fut(_: asyncio.Future[Any]) -> None:
-            # Completed before t_s: wake now and uncount the sleeper (its heap entry is skipped as done).
-            if not wake.done():
-                wake.set_result(None)
-                self._sleeping -= 1
-
-        fut.add_done_callback(woken_by_fut)
+        self._waits[fut] = True
         try:
             self._maybe_jump()
-            await wake
+            await fut
         except asyncio.CancelledError:
-            if not wake.done():
-                wake.cancel()
-                self._sleeping -= 1
-            elif wake.cancelled():
+            if self._waits.get(fut):  # still counted as sleeping
                 self._sleeping -= 1
             raise
         finally:
-            fut.remove_done_callback(woken_by_fut)
-        return fut.done()
+            counted = self._waits.pop(fut, False)
+        if counted:  # completed by the counterpart, not yet settled: uncount it now
+            self._sleeping -= 1
+        if fut in self._timed_out:
+            self._timed_out.discard(fut)
+            return False
+        return True
+
+    def _settle_waits(self) -> bool:
+        """Uncount the waits whose future another task completed (their waiter is runnable, not asleep);
+        True when there was one (then time must not move now)."""
+        settled = False
+        for fut, counted in self._waits.items():
+            if counted and fut.done():
+                self._waits[fut] = False
+                self._sleeping -= 1
+                settled = True
+        return settled
 
     def _maybe_jump(self) -> None:
         # Deferred by one loop iteration, so tasks that are already runnable (e.g. just created
@@ -282,6 +295,8 @@ class VirtualClock:
         self._jump_if_idle()
 
     def _jump_if_idle(self) -> None:
+        if self._waits and self._settle_waits():
+            return
         while self._participants > 0 and self._sleeping >= self._participants and self._heap:
             t_s, _prio, _seq, fut = heapq.heappop(self._heap)
             if fut.done():  # cancelled sleeper, already uncounted
@@ -289,6 +304,9 @@ class VirtualClock:
             self._sleeping -= 1
             if t_s > self._now:
                 self._now = t_s
+            if fut in self._waits:  # a wait timed out: the clock completes the caller's future
+                self._waits[fut] = False
+                self._timed_out.add(fut)
             fut.set_result(None)
             return
 
@@ -297,11 +315,6 @@ class VirtualClock:
         if dt_s < 0:
             raise ValueError("VirtualClock.advance: dt_s must be >= 0 (time never goes backwards)")
         self._now += dt_s
-
-
-def _resolve(fut: asyncio.Future[None]) -> None:
-    if not fut.done():
-        fut.set_result(None)
 
 
 def _current_task() -> asyncio.Task[Any] | None:

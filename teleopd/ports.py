@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Mapping
 from contextlib import AbstractContextManager
-from typing import Any, Protocol
+from typing import Protocol
 
 from teleopd.messages import (
     AttitudeReading,
@@ -31,8 +31,9 @@ class Clock(Protocol):
 
     async def sleep_until(self, t_s: float, priority: int = 0) -> None: ...
 
-    async def wait_until(self, fut: asyncio.Future[Any], t_s: float, priority: int = 0) -> bool:
-        """Until ``fut`` is done or ``t_s``, whichever is first; True when ``fut`` is done."""
+    async def wait_until(self, fut: asyncio.Future[None], t_s: float, priority: int = 0) -> bool:
+        """Wait for the caller's own ``fut`` until ``t_s`` at most (the clock completes it then); True when
+        its counterpart completed it first."""
         ...
 
     def participant(self) -> AbstractContextManager[None]: ...

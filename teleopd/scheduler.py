@@ -16,12 +16,13 @@ rate divides the task rate (a pose every tick or every n-th tick); otherwise the
 the offset only wanders within its bound (no lock, no harm). Pure arithmetic on the injected clock:
 the virtual clock runs it deterministically.
 
-Waiting for the reference (``ref_wait_s``): a phase-locked task whose reference has come at each of
-its last :data:`REF_STREAK` ticks (a stream at the task's rate, locked) and finds at a tick that no new
-one came since the previous tick waits for it, at most ``ref_wait_s`` past its wake-up, before it runs
-the tick: a late event is then used by the tick it was meant for instead of one period later. The
-reference's owner calls :meth:`Scheduler.reference_arrived` when one comes. A stream slower than the
-task (no streak) is never waited for, so its ticks keep their grid.
+Waiting for the reference (``ref_wait_s``): a phase-locked tick that finds no reference newer than the
+one the previous tick used, while the stream's spacing (the shorter of its last two) puts the next one
+within ``ref_wait_s`` of this tick's deadline, waits for it, until ``deadline + ref_wait_s`` at
+most, before it runs: a late event is then used by the tick it was meant for instead of one period
+later. The reference's owner calls :meth:`Scheduler.reference_arrived` when one comes. A stream whose
+next event is not due near the deadline (a slower one between its events, one whose event was lost a
+period ago) is not waited for, so those ticks keep their grid; the grid itself never moves for a wait.
 """
 
 from __future__ import annotations
@@ -41,9 +42,6 @@ TickFn = Callable[[float], Awaitable[None]]
 PhaseRef = Callable[[], "float | None"]
 """Where a phase-locked task's ticks should fall [s, daemon clock]: the newest reference event plus its
 margin, or None while there is none."""
-
-REF_STREAK = 3
-"""Consecutive ticks that each found a new reference, after which a tick without one waits for it."""
 
 PHASE_GAIN = 0.5
 """Fraction of the phase error corrected per reference event (before the ``max_slew`` bound): a first-
@@ -181,8 +179,11 @@ class Scheduler:
         max_step = task.max_slew * period
         last_ref: float | None = None
         wait_s = task.ref_wait_s if phase_ref is not None else 0.0
-        used_ref: float | None = None
-        streak = 0
+        used_ref: float | None = None  # the reference the previous tick ran on
+        # The two distinct ones before it: the shorter of the last two spacings predicts the next (a late
+        # reference lengthens one spacing and shortens the next; the shorter one is the stream's or less).
+        prior_ref: float | None = None
+        prior2_ref: float | None = None
         k = 0
         with clock.participant():
             while True:
@@ -197,18 +198,25 @@ class Scheduler:
                 if wait_s > 0.0:
                     assert phase_ref is not None
                     ref = phase_ref()
-                    if ref is not None and ref == used_ref and streak >= REF_STREAK:
-                        # Locked to a reference at our rate, and this period's has not come yet: wait.
+                    if (
+                        ref is not None
+                        and ref == used_ref
+                        and prior2_ref is not None
+                        and prior_ref is not None
+                        and woke < deadline + wait_s
+                        and abs(ref + min(ref - prior_ref, prior_ref - prior2_ref) - deadline) <= wait_s
+                    ):
+                        # No new reference yet, and the stream's spacing says it is due about now: wait.
                         task.ref_waits += 1
                         waiter = task.ref_waiter = asyncio.get_running_loop().create_future()
                         try:
-                            if not await clock.wait_until(waiter, woke + wait_s, priority):
+                            if not await clock.wait_until(waiter, deadline + wait_s, priority):
                                 task.ref_wait_timeouts += 1
                         finally:
                             task.ref_waiter = None
                         ref = phase_ref()
-                    streak = streak + 1 if ref is not None and ref != used_ref else 0
-                    used_ref = ref
+                    if ref != used_ref:
+                        prior2_ref, prior_ref, used_ref = prior_ref, used_ref, ref
                 await tick(deadline)
                 k += 1
                 if phase_ref is not None:

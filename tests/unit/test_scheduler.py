@@ -255,32 +255,52 @@ def test_a_locked_tick_whose_reference_is_late_waits_for_it_and_runs_when_it_arr
     assert others and all(abs(d - 0.0003) < 0.00005 for d in others)
 
 
-def test_a_lost_reference_is_waited_for_no_longer_than_ref_wait_s_then_the_tick_runs_on_the_last() -> None:
-    # given a task locked to poses at its rate, and the pose due at ~3 s lost
+@pytest.mark.parametrize("lost", [1, 2])
+def test_a_lost_reference_is_waited_for_no_longer_than_ref_wait_s_then_the_tick_runs_on_the_last(
+    lost: int,
+) -> None:
+    # given a task locked to poses at its rate, and the pose due at ~3 s lost (or two in a row)
     events = list(EVENTS_250HZ)
-    lost = min(range(len(events)), key=lambda j: abs(events[j] - 3.0))
-    del events[lost]
+    first = min(range(len(events)), key=lambda j: abs(events[j] - 3.0))
+    last_before = events[first - 1]
+    del events[first : first + lost]
     ticks, sched = run_with_arrivals(events, 0.0005, 3.5)
-    # then one tick waited 0.5 ms, ran on the previous pose, and the ticks after it do not wait again
-    # until the stream has come back for REF_STREAK ticks
+    # then one tick waited 0.5 ms and ran on the previous pose; the next one, whose pose is a period
+    # overdue by then, does not wait again
     stats = sched.statistics()[0]
     assert (stats.ref_waits, stats.ref_wait_timeouts) == (1, 1)
-    waited = next(
-        i for i, (t, newest) in enumerate(ticks) if newest == events[lost - 1] and t - newest > 0.001
-    )
+    waited = next(i for i, (t, new) in enumerate(ticks) if new == last_before and t - new > 0.001)
     assert ticks[waited][0] - ticks[waited - 1][0] == pytest.approx(0.004 + 0.0005, abs=1e-6)
     # and the grid itself did not move: the next tick is back on it
     assert ticks[waited + 1][0] - ticks[waited - 1][0] == pytest.approx(0.008, abs=1e-6)
 
 
-def test_a_reference_slower_than_the_task_is_never_waited_for() -> None:
-    # given 120 Hz poses (no streak of a pose each tick)
-    events = [0.0013 + j / 120 for j in range(500)]
-    ticks, sched = run_with_arrivals(events, 0.0005, 3.0)
+def test_every_late_reference_of_a_locked_stream_is_caught() -> None:
+    # given three poses 0.4 ms late: two in a row, then one five ticks later
+    events = list(EVENTS_250HZ)
+    late = min(range(len(events)), key=lambda j: abs(events[j] - 3.0))
+    for j in (late, late + 1, late + 5):
+        events[j] += 0.0004
+    ticks, sched = run_with_arrivals(events, 0.0005, 3.5)
+    # then each was waited for and used by its own tick, at its arrival
     stats = sched.statistics()[0]
-    assert stats.ref_waits == 0
+    assert (stats.ref_waits, stats.ref_wait_timeouts) == (3, 0)
+    for j in (late, late + 1, late + 5):
+        assert any(abs(t - events[j]) < 1e-9 and new == events[j] for t, new in ticks)
+
+
+@pytest.mark.parametrize("ref_hz", [120.0, 180.0, 200.0, 240.0])
+def test_a_stream_at_another_rate_is_waited_for_only_when_its_next_event_is_due(ref_hz: float) -> None:
+    # given poses at a rate the task's does not equal (no lock)
+    events = [0.0013 + j / ref_hz for j in range(int(3.0 * ref_hz))]
+    ticks, sched = run_with_arrivals(events, 0.0005, 3.0)
+    # then a tick waits only for a pose its spacing puts near the deadline, which then comes (no wait
+    # times out), the gaps stay within the slew bound plus the wait, and the mean rate is kept
+    stats = sched.statistics()[0]
+    assert stats.ref_wait_timeouts == 0, stats
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(ticks)]
-    assert max(gaps) <= 0.004 * 1.005 + 1e-12
+    assert max(gaps) <= 0.004 * 1.005 + 0.0005 + 1e-12
+    assert (len(ticks) - 1) / (ticks[-1][0] - ticks[0][0]) == pytest.approx(250.0, rel=2e-3)
 
 
 def test_ref_wait_s_is_checked_against_the_period() -> None:
