@@ -13,7 +13,7 @@ import pytest
 BENCH = Path(__file__).resolve().parents[2] / "bench"
 
 CASES = {
-    "haptic_loop.py": (["--seconds", "1"], r"haptic task: target 500 Hz, achieved [\d.]+ Hz"),
+    "haptic_loop.py": (["--seconds", "2"], r"haptic task: target 500 Hz, achieved [\d.]+ Hz"),
     "natnet_parse.py": (
         ["--calls", "200", "--latency-samples", "50"],
         r"datagram-to-mailbox latency on loopback \(50 frames\): sendto -> receive callback median \d+ us",
