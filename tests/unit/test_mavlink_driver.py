@@ -13,7 +13,7 @@ import asyncio
 import contextlib
 import math
 import os
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
@@ -232,6 +232,21 @@ async def started(
     return peer, ap, clock
 
 
+@contextlib.asynccontextmanager
+async def connected(
+    settings: dict[str, Any] | None = None, **peer_kwargs: Any
+) -> AsyncIterator[tuple[FakePx4, MavlinkAutopilot, MonotonicClock]]:
+    """:func:`started`, closed on the way out: the driver, then the peer."""
+    peer, ap, clock = await started(settings, **peer_kwargs)
+    try:
+        yield peer, ap, clock
+    finally:
+        try:
+            await ap.close()
+        finally:
+            await peer.stop()
+
+
 def setpoint(clock: MonotonicClock, rates: tuple[float, ...], thrust: float) -> AttitudeSetpoint:
     return AttitudeSetpoint(clock.now(), np.array(rates), 20.0, thrust)
 
@@ -242,8 +257,7 @@ def setpoint(clock: MonotonicClock, rates: tuple[float, ...], thrust: float) -> 
 def test_setpoints_carry_frd_body_rates_clamped_thrust_and_ignore_attitude() -> None:
     async def body() -> None:
         # given a connected driver
-        peer, ap, clock = await started()
-        try:
+        async with connected() as (peer, ap, clock):
             # when the control tick sends three setpoints, one with thrust above 1 and one below 0
             for thrust in (0.45, 1.7, -0.2):
                 await ap.send_setpoint(setpoint(clock, (0.1, 0.2, 0.3), thrust))
@@ -259,9 +273,6 @@ def test_setpoints_carry_frd_body_rates_clamped_thrust_and_ignore_attitude() -> 
             assert [m.thrust for m in sent] == pytest.approx([0.45, 1.0, 0.0])
             assert ap.setpoints_thrust_clamped == 2
             assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 191 for m in sent)
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
@@ -269,8 +280,7 @@ def test_setpoints_carry_frd_body_rates_clamped_thrust_and_ignore_attitude() -> 
 def test_the_autopilots_timesync_request_is_answered_on_the_daemon_clock() -> None:
     async def body() -> None:
         # given a connected driver
-        peer, ap, clock = await started()
-        try:
+        async with connected() as (peer, ap, clock):
             # when the autopilot sends an answer to someone else's request and then a request (tc1 0)
             host_s = clock.host_monotonic_offset_s
             before_ns = int((clock.now() + host_s) * 1e9)
@@ -284,9 +294,6 @@ def test_the_autopilots_timesync_request_is_answered_on_the_daemon_clock() -> No
             assert answer.ts1 == 987_654_321
             assert before_ns <= answer.tc1 <= after_ns
             assert ap.timesync_answered == 1 and ap.statistics()["timesync_answered"] == 1
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
@@ -328,8 +335,7 @@ def test_non_finite_or_misshapen_setpoint_is_dropped_and_counted(
     rates: tuple[float, ...], thrust: float
 ) -> None:
     async def body() -> None:
-        peer, ap, clock = await started()
-        try:
+        async with connected() as (peer, ap, clock):
             # given a connected driver; when a non-finite setpoint and then a good one are sent
             await ap.send_setpoint(setpoint(clock, rates, thrust))
             await ap.send_setpoint(setpoint(clock, (0.0, 0.0, 0.0), 0.5))
@@ -338,17 +344,13 @@ def test_non_finite_or_misshapen_setpoint_is_dropped_and_counted(
             # then only the good one went out, and the bad one is counted
             assert len(peer.of_type("SET_ATTITUDE_TARGET")) == 1
             assert ap.setpoints_nonfinite == 1 and ap.setpoints_sent == 1
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_setpoint_stream_matches_the_ticks_and_nothing_resends_after_they_stop() -> None:
     async def body() -> None:
-        peer, ap, clock = await started()
-        try:
+        async with connected() as (peer, ap, clock):
             # given a 250 Hz tick loop on absolute deadlines for 0.4 s
             n = 100
             t = clock.now()
@@ -364,9 +366,6 @@ def test_setpoint_stream_matches_the_ticks_and_nothing_resends_after_they_stop()
             await asyncio.sleep(0.3)
             assert len(peer.of_type("SET_ATTITUDE_TARGET")) == n
             assert len(peer.of_type("HEARTBEAT")) >= 1, "the 1 Hz heartbeat still goes out"
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
@@ -436,8 +435,7 @@ def test_udpin_sends_nothing_before_the_autopilot_has_been_heard_then_answers_it
 # =============================================================================================
 def test_attitude_from_px4_is_converted_to_world_flu_and_stamped_on_arrival() -> None:
     async def body() -> None:
-        peer, ap, clock = await started()
-        try:
+        async with connected() as (_peer, ap, clock):
             # given PX4 reports roll 0.05, pitch -0.1, yaw 0.5 (FRD in LOCAL_FRD) and FRD rates
             await until(lambda: ap.latest_attitude() is not None, what="an attitude")
             a = ap.latest_attitude()
@@ -447,17 +445,13 @@ def test_attitude_from_px4_is_converted_to_world_flu_and_stamped_on_arrival() ->
             assert a.body_rate_rad_s == pytest.approx([0.01, 0.02, -0.03])
             assert 0.0 <= clock.now() - a.stamp_s < 1.0
             assert ap.health().state is HealthState.OK
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_optional_telemetry_is_converted_when_present() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given PX4 sends ATTITUDE_QUATERNION, LOCAL_POSITION_NED and BATTERY_STATUS (in FRD/NED units)
             peer.send(peer.mav.attitude_quaternion_encode(1, 0.9659, 0.0, 0.0, -0.2588, 0.1, -0.2, -0.3))
             peer.send(peer.mav.local_position_ned_encode(1, 1.0, -2.0, -0.5, 0.2, -0.1, 0.05))
@@ -473,9 +467,6 @@ def test_optional_telemetry_is_converted_when_present() -> None:
             assert lp.velocity_m_s == pytest.approx([0.2, 0.1, -0.05])
             assert bat.voltage_v == pytest.approx(16.0) and bat.current_a == pytest.approx(12.34)
             assert bat.remaining_fraction == pytest.approx(0.8)
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
@@ -517,8 +508,7 @@ def test_a_ground_station_heartbeat_is_never_the_target() -> None:
 
 def test_heartbeat_gives_armed_state_and_pymavlink_mode_name() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given PX4 disarmed in POSCTL; then the status says so
             s = ap.status()
             assert s.connected and not s.armed and s.mode == "POSCTL" and s.heartbeat_age_s is not None
@@ -526,9 +516,6 @@ def test_heartbeat_gives_armed_state_and_pymavlink_mode_name() -> None:
             peer.armed, peer.custom_mode = True, LOITER
             await until(lambda: ap.status().mode == "LOITER" and ap.status().armed, what="LOITER armed")
             assert not ap.status().offboard_under_control
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
@@ -579,8 +566,7 @@ def test_int32_param_values_are_reinterpreted_bytewise() -> None:
 # =============================================================================================
 def test_arm_accepted_is_confirmed_from_the_heartbeat_and_logged() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given a disarmed PX4 that accepts arming; when the operator asks to arm
             with structlog.testing.capture_logs() as logs:
                 result = await ap.command("arm")
@@ -593,17 +579,13 @@ def test_arm_accepted_is_confirmed_from_the_heartbeat_and_logged() -> None:
             ]
             events = [e["event"] for e in logs]
             assert "autopilot_command" in events and "autopilot_command_result" in events
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_denied_command_reports_px4_statustext_reason() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given PX4 refuses OFFBOARD with its reason in a STATUSTEXT
             peer.ack_script[mavlink.MAV_CMD_DO_SET_MODE] = [mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
             peer.refusal_text = "Switching to Offboard is currently not available"
@@ -614,17 +596,13 @@ def test_denied_command_reports_px4_statustext_reason() -> None:
             assert "TEMPORARILY_REJECTED" in result.detail and "not available" in result.detail
             assert len(peer.commands()) == 1
             assert ap.status().mode == "POSCTL"
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_unanswered_command_is_retried_with_confirmation_then_times_out() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given PX4 never answers arming
             peer.ack_script[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = [None, None, None]
             # when the operator asks to arm
@@ -633,17 +611,13 @@ def test_unanswered_command_is_retried_with_confirmation_then_times_out() -> Non
             assert result.outcome is CommandOutcome.TIMEOUT
             assert [c.confirmation for c in peer.commands()] == [0, 1, 2]
             assert "3 tries" in result.detail
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_ack_after_a_retry_is_accepted() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given the first try is lost and the second is accepted
             peer.ack_script[mavlink.MAV_CMD_DO_SET_MODE] = [None, mavlink.MAV_RESULT_ACCEPTED]
             await ap.send_setpoint(setpoint(MonotonicClock(), (0.0, 0.0, 0.0), 0.5))
@@ -651,17 +625,13 @@ def test_ack_after_a_retry_is_accepted() -> None:
             # then the command succeeds after two tries and the heartbeat shows LOITER
             assert result.outcome is CommandOutcome.ACCEPTED, result
             assert len(peer.commands()) == 2 and ap.status().mode == "LOITER"
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_in_progress_ack_waits_for_the_final_answer_without_resending() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given PX4 answers IN_PROGRESS; then (to the retry-less wait) nothing more until we script it
             peer.ack_script[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = [mavlink.MAV_RESULT_IN_PROGRESS]
             task = asyncio.create_task(ap.command("arm"))
@@ -674,41 +644,30 @@ def test_in_progress_ack_waits_for_the_final_answer_without_resending() -> None:
             # then it is accepted; the in-progress answer kept the driver from re-sending at once
             assert result.outcome is CommandOutcome.ACCEPTED
             assert len(peer.commands()) == 1
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_mode_change_acked_but_not_seen_in_the_heartbeat_is_reported_denied() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given PX4 ACKs the mode request as accepted but stays in POSCTL (the packed-word pitfall)
             peer.apply_commands = False
             result = await ap.command("land")
             # then the driver does not believe the ACK: denied, saying what the heartbeat still says
             assert result.outcome is CommandOutcome.DENIED
             assert "POSCTL" in result.detail
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_unknown_command_is_unsupported_and_sends_nothing() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             result = await ap.command("self-destruct")
             assert result.outcome is CommandOutcome.UNSUPPORTED
             await asyncio.sleep(0.05)
             assert peer.commands() == []
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
@@ -736,8 +695,7 @@ def test_command_without_an_autopilot_times_out_at_once_and_sends_nothing() -> N
 # =============================================================================================
 def test_link_is_lost_after_the_heartbeat_timeout_and_ok_when_heartbeats_return() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             assert ap.status().connected and ap.health().state is HealthState.OK
             # when the link goes silent (cable pulled)
             with structlog.testing.capture_logs() as logs:
@@ -754,17 +712,13 @@ def test_link_is_lost_after_the_heartbeat_timeout_and_ok_when_heartbeats_return(
                 )
             events = [e["event"] for e in logs]
             assert "autopilot_link_lost" in events and "autopilot_link_restored" in events
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_px4_leaving_offboard_by_itself_is_a_reported_mode_loss() -> None:
     async def body() -> None:
-        peer, ap, clock = await started()
-        try:
+        async with connected() as (peer, ap, clock):
             # given PX4 armed in OFFBOARD following teleopd's stream
             peer.armed, peer.custom_mode = True, OFFBOARD
             await until(lambda: ap.status().mode == "OFFBOARD", what="OFFBOARD")
@@ -784,17 +738,13 @@ def test_px4_leaving_offboard_by_itself_is_a_reported_mode_loss() -> None:
             # and when the operator brings it back to OFFBOARD, the loss is cleared
             assert (await ap.command("offboard")).outcome is CommandOutcome.ACCEPTED
             assert ap.health().state is HealthState.OK
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_px4_in_a_failsafe_degrades_the_health() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # given PX4 armed, then reporting system_status CRITICAL (armed in a failsafe)
             peer.armed = True
             await until(lambda: ap.status().armed and ap.health().state is HealthState.OK, what="armed, ok")
@@ -802,17 +752,13 @@ def test_px4_in_a_failsafe_degrades_the_health() -> None:
             # then the driver's health says so
             await until(lambda: ap.health().state is HealthState.DEGRADED, what="degraded")
             assert "CRITICAL" in (ap.health().error or "")
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_commanded_mode_change_is_not_a_mode_loss() -> None:
     async def body() -> None:
-        peer, ap, clock = await started()
-        try:
+        async with connected() as (peer, ap, clock):
             peer.armed, peer.custom_mode = True, OFFBOARD
             await until(lambda: ap.status().mode == "OFFBOARD", what="OFFBOARD")
             await ap.send_setpoint(setpoint(clock, (0.0, 0.0, 0.0), 0.5))
@@ -820,9 +766,6 @@ def test_commanded_mode_change_is_not_a_mode_loss() -> None:
             assert (await ap.command("hold")).outcome is CommandOutcome.ACCEPTED
             # then leaving OFFBOARD was expected
             assert ap.mode_losses == 0 and ap.health().state is HealthState.OK
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
@@ -890,8 +833,7 @@ def mocap(t: float, valid: bool = True) -> MocapPose:
 
 def test_mocap_pose_goes_out_as_odometry_in_local_frd() -> None:
     async def body() -> None:
-        peer, ap, clock = await started()
-        try:
+        async with connected() as (peer, ap, clock):
             # given a pose in W (the fact sheet's example); when sent
             ap.send_mocap_pose(mocap(1.5))
             await until(lambda: len(peer.of_type("ODOMETRY")) == 1, what="ODOMETRY")
@@ -916,19 +858,15 @@ def test_mocap_pose_goes_out_as_odometry_in_local_frd() -> None:
             bad = MocapPose(1.8, 1.801, np.array([math.nan, 0.0, 0.0]), np.array([1.0, 0, 0, 0]))
             ap.send_mocap_pose(bad)
             assert ap.mocap_dropped == 2 and ap.mocap_sent == 2
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
 
 def test_mocap_pose_as_vision_position_estimate_in_local_ned_for_an_enu_world() -> None:
     async def body() -> None:
-        peer, ap, clock = await started(
+        async with connected(
             settings={"mocap_message": "vision_position_estimate", "world_frame": "enu"}
-        )
-        try:
+        ) as (peer, ap, clock):
             ap.send_mocap_pose(mocap(2.0))
             await until(lambda: len(peer.of_type("VISION_POSITION_ESTIMATE")) == 1, what="VPE")
             m = peer.of_type("VISION_POSITION_ESTIMATE")[0]
@@ -936,9 +874,6 @@ def test_mocap_pose_as_vision_position_estimate_in_local_ned_for_an_enu_world() 
             assert (m.roll, m.pitch) == pytest.approx((0.0, 0.0), abs=1e-9)
             assert m.yaw == pytest.approx(math.radians(60.0))
             assert m.usec == int((2.0 + clock.host_monotonic_offset_s) * 1e6)
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
@@ -1051,8 +986,7 @@ def test_handler_exceptions_are_counted_not_raised() -> None:
 
 def test_garbage_over_the_socket_is_counted_and_the_link_stays_up() -> None:
     async def body() -> None:
-        peer, ap, _ = await started()
-        try:
+        async with connected() as (peer, ap, _):
             # when the peer sends random datagrams between its good packets
             rng = np.random.default_rng(0)
             for _ in range(50):
@@ -1062,9 +996,6 @@ def test_garbage_over_the_socket_is_counted_and_the_link_stays_up() -> None:
             n = ap.attitude_received
             await until(lambda: ap.attitude_received > n + 3, what="attitude still flowing")
             assert ap.status().connected
-        finally:
-            await ap.close()
-            await peer.stop()
 
     run(body())
 
