@@ -275,7 +275,7 @@ async def measure(
         priority=1,
         phase_ref=phase_ref if sync == "mocap" else None,
         max_slew=params.control_sync_slew,
-        ref_wait_s=wait_s if sync == "mocap" else 0.0,
+        ref_wait_s=wait_s,
     )
     if sync == "mocap":
         mocap.on_arrival = functools.partial(scheduler.reference_arrived, "control")

@@ -68,9 +68,7 @@ class SpinningSelector(selectors.SelectSelector):
         end = math.inf if timeout is None else clock() + timeout
         poll = super().select
         while True:
-            # A real wait of at most SPIN_POLL_S: the GIL is released meanwhile, so the process's other
-            # threads (the recorder's writer, the drivers' workers) run (a pure busy-wait starved them:
-            # a thread's 1 ms sleep then returned 7 ms late at p50, 107 ms at worst).
+            # A real wait of at most SPIN_POLL_S, releasing the GIL (class docstring).
             ready = poll(min(SPIN_POLL_S, max(0.0, end - clock())))
             if ready or clock() >= end:
                 return ready
@@ -165,9 +163,9 @@ class VirtualClock:
         self._members: dict[asyncio.Task[Any], int] = {}
         """Participant tasks (value: nesting depth of :meth:`participant`)."""
         self._self_jumps = 0
-        self._waits: dict[asyncio.Future[None], bool] = {}
-        """Futures of :meth:`wait_until` in progress (value: still counted as sleeping)."""
-        self._timed_out: set[asyncio.Future[None]] = set()
+        self._waits: dict[asyncio.Future[None], str] = {}
+        """Futures of :meth:`wait_until` in progress: ``asleep`` (counted as sleeping), ``woken`` (completed
+        by the counterpart, uncounted) or ``timed out`` (completed by the clock at t_s, uncounted)."""
 
     def now(self) -> float:
         return self._now
@@ -250,30 +248,24 @@ class VirtualClock:
         self._self_jumps = 0
         heapq.heappush(self._heap, (t_s, priority, next(self._seq), fut))
         self._sleeping += 1
-        self._waits[fut] = True
+        self._waits[fut] = "asleep"
         try:
             self._maybe_jump()
             await fut
-        except asyncio.CancelledError:
-            if self._waits.get(fut):  # still counted as sleeping
-                self._sleeping -= 1
-            raise
         finally:
-            counted = self._waits.pop(fut, False)
-        if counted:  # completed by the counterpart, not yet settled: uncount it now
-            self._sleeping -= 1
-        if fut in self._timed_out:
-            self._timed_out.discard(fut)
-            return False
-        return True
+            # Completed by the counterpart and not yet settled, or cancelled: uncount it now.
+            state = self._waits.pop(fut)
+            if state == "asleep":
+                self._sleeping -= 1
+        return state != "timed out"
 
     def _settle_waits(self) -> bool:
         """Uncount the waits whose future another task completed (their waiter is runnable, not asleep);
         True when there was one (then time must not move now)."""
         settled = False
-        for fut, counted in self._waits.items():
-            if counted and fut.done():
-                self._waits[fut] = False
+        for fut, state in self._waits.items():
+            if state == "asleep" and fut.done():
+                self._waits[fut] = "woken"
                 self._sleeping -= 1
                 settled = True
         return settled
@@ -305,8 +297,7 @@ class VirtualClock:
             if t_s > self._now:
                 self._now = t_s
             if fut in self._waits:  # a wait timed out: the clock completes the caller's future
-                self._waits[fut] = False
-                self._timed_out.add(fut)
+                self._waits[fut] = "timed out"
             fut.set_result(None)
             return
 

@@ -329,7 +329,7 @@ class Daemon:
                 phase_ref=self._mocap_phase_ref if p.control_sync == "mocap" else None,
                 max_slew=p.control_sync_slew,
                 phase_s=stagger,
-                ref_wait_s=p.control_sync_wait_s if p.control_sync == "mocap" else 0.0,
+                ref_wait_s=p.control_sync_wait_s,  # (used only with phase_ref)
             )
             self.scheduler.add("arm_bus", p.arm_bus_hz, self._tick_arm, priority=2, phase_s=stagger)
             self.scheduler.add("status", p.status_hz, self._tick_status, priority=3, phase_s=stagger)

@@ -59,7 +59,7 @@ def test_on_virtual_time_a_future_nobody_completes_is_completed_by_the_clock_at_
 
     asyncio.run(main())
     assert seen == [("waiter", False, 0.5), ("other", True, 3.0), ("waiter", False, 4.0)]
-    assert clock._sleeping == 0 and not clock._waits and not clock._timed_out
+    assert clock._sleeping == 0 and not clock._waits
 
 
 def test_on_virtual_time_a_wait_completed_just_before_a_pending_time_check_is_not_jumped_past() -> None:
