@@ -169,6 +169,11 @@ class World:
         """Set by the in-process autopilot when ``sim.faults`` has a stall (drivers.mock.sim_devices):
         the other devices call it with the time before they advance the world, so PX4 steps through
         the window at its own rate. None: nothing to call."""
+        # The sample captured at t = 0 exists before any advance: with ``mocap.latency_s`` 0 it arrives
+        # at once, and a consumer waiting for it at t = 0 would otherwise wait on a world that
+        # ``advance_to(0)`` never moves (a virtual-time spin). Same pose and noise draw as when the first
+        # advance captured it.
+        self._capture(0.0)
 
     # ---- time -------------------------------------------------------------------------------------
 

@@ -465,6 +465,26 @@ def test_mocap_samples_arrive_at_120_hz_with_the_configured_latency() -> None:
     assert [s.capture_t_s for s in w.pop_mocap_samples()] == [pytest.approx(1.0)]
 
 
+def test_mocap_with_zero_latency_delivers_the_first_sample_at_t0_without_an_advance() -> None:
+    # Regression: with latency 0 the first sample's arrival is t = 0, where advance_to(0) is a no-op; a
+    # consumer waiting for it (SimMocap.wait_pose on the virtual clock) spun forever at t = 0.
+    w = world({"mocap": {"latency_s": 0.0}})
+    assert w.next_mocap_arrival_s() == 0.0
+    assert [s.capture_t_s for s in w.pop_mocap_samples()] == [0.0]
+    assert w.next_mocap_arrival_s() == pytest.approx(1 / 120)
+
+
+def test_mocap_first_sample_is_the_same_whether_captured_at_start_or_on_the_first_advance() -> None:
+    a = world()
+    a.advance_to(0.5)
+    b = world()
+    b.advance_to(0.1)
+    b.advance_to(0.5)
+    first_a, first_b = a.pop_mocap_samples()[0], b.pop_mocap_samples()[0]
+    assert first_a.capture_t_s == first_b.capture_t_s == 0.0
+    assert np.array_equal(first_a.position_m, first_b.position_m)
+
+
 def test_mocap_noise_is_seeded_and_has_the_configured_spread() -> None:
     def positions(seed: int) -> np.ndarray:
         w = world(seed=seed)
