@@ -11,7 +11,15 @@ index, and an index that changed during a run says the run straddled a change of
 
 from __future__ import annotations
 
+import json
+import os
+import sys
 import time
+from pathlib import Path
+
+FIGURES_ENV = "TELEOPD_BENCH_FIGURES"
+"""When set, the path of a JSON-lines file each benchmark appends its figures and host lines to
+(``bench/run_all.py`` sets it and builds docs/benchmarks.md from it)."""
 
 REFERENCE_ITERATIONS = 1_000_000
 """Iterations of the reference loop (about 0.2-0.4 s on this project's VM)."""
@@ -49,8 +57,34 @@ def speed_line(when: str) -> str:
     """``host speed (WHEN): 1 M-iteration Python loop in X ms; 1 ms sleep late p50 / p99`` for the
     benchmark's output."""
     p50, p99 = wake_up_lateness_ms()
+    loop_ms = reference_loop_ms()
+    _append({"host": when, "loop_ms": round(loop_ms, 1), "sleep_late_p50_ms": p50, "sleep_late_p99_ms": p99})
     return (
         f"host speed ({when}): {REFERENCE_ITERATIONS / 1e6:g} M-iteration Python loop in "
-        f"{reference_loop_ms():.0f} ms; a 1 ms sleep wakes late by p50 {p50:.2f} ms, p99 {p99:.2f} ms "
+        f"{loop_ms:.0f} ms; a 1 ms sleep wakes late by p50 {p50:.2f} ms, p99 {p99:.2f} ms "
         "(lower is faster; compare figures only at similar values)"
     )
+
+
+def _append(record: dict[str, object]) -> None:
+    path = os.environ.get(FIGURES_ENV)
+    if not path:
+        return
+    record = {"bench": Path(sys.argv[0]).name, **record}
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def figure(
+    name: str, value: float | int | str | None, unit: str = "", goal: str = "", met: bool | None = None
+) -> None:
+    """Print one headline figure of a benchmark (``FIGURE name: value unit; goal ...: met``) and, under
+    ``bench/run_all.py``, append it to the figures file. ``goal``: the target as text (``>= 495 Hz``),
+    empty when the figure has none; ``met``: whether this run met it (None: no goal, or not decidable).
+    ``value`` None: not measured in this run (say why in ``unit``)."""
+    shown = "not measured" if value is None else (f"{value:.4g}" if isinstance(value, float) else str(value))
+    tail = ""
+    if goal:
+        tail = f"; goal {goal}: " + ("met" if met else "not met" if met is not None else "n/a")
+    print(f"FIGURE {name}: {shown} {unit}{tail}".rstrip(), flush=True)
+    _append({"name": name, "value": value, "unit": unit, "goal": goal, "met": met})

@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _host import speed_line
+from _host import figure, speed_line
 
 from drivers.emulators.px4 import Px4Emulator
 from drivers.mavlink.autopilot import MavlinkAutopilot
@@ -414,6 +414,23 @@ def main() -> None:
                     else ""
                 )
             )
+            err = abs(r["rate_error_pct"])
+            figure(
+                f"setpoint rate error at {rate} Hz (sync {sync}, mocap {mocap_hz:g} Hz)",
+                round(err, 3),
+                "%",
+                "<= 1 %",
+                err <= 1.0,
+            )
+            if sync == "mocap" and mocap_hz == float(rate):
+                p99 = round(r["arrival_p99_ms"], 3)
+                figure(
+                    f"mocap arrival -> setpoint on the wire p99 at {rate} Hz (phase-locked)",
+                    p99,
+                    "ms",
+                    "<= 1 ms",
+                    p99 <= 1.0,
+                )
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import statistics
 import time
 
 import numpy as np
-from _host import speed_line
+from _host import figure, speed_line
 
 from teleopd.config import load_raw
 from teleopd.core import ControlCore, ControlInputs, HapticCore, HapticInputs
@@ -92,6 +92,10 @@ def main() -> None:
 
     print(line("control tick (UAM laws + observers + detector)", times_ctrl))
     print(line(f"full step (control + {args.haptic_per_control} haptic ticks)", times_all))
+    figure("control tick median", round(statistics.median(times_ctrl), 1), "us")
+    full = round(statistics.median(times_all), 1)
+    label = f"full step median (control + {args.haptic_per_control} haptic)"
+    figure(label, full, "us", "<= 100 us", full <= 100.0)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from _host import speed_line
+from _host import figure, speed_line
 
 from teleopd.record.reader import read_run
 from teleopd.runner import run_daemon
@@ -104,6 +104,13 @@ def main() -> None:
             f"{span:.1f} s; summary {json.dumps({k: v for k, v in timing.items() if k != 'target_hz'})}"
         )
         print(f"haptic_bus health per second: {' '.join(devices)}")
+        rate = round(len(states) / span, 1)
+        target = float(timing["target_hz"])
+        figure(
+            "haptic task over the emulated bus", rate, "Hz", f">= {0.99 * target:g} Hz", rate >= 0.99 * target
+        )
+        ok = sum(1 for d in devices if d == "ok")
+        figure("haptic bus ok per 1 s diagnostics", f"{ok}/{len(devices)}", "", "all", ok == len(devices))
     finally:
         assert proc.stdin is not None
         proc.stdin.close()

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from _host import speed_line
+from _host import figure, speed_line
 
 from drivers.emulators.natnet_scene import Scene
 from drivers.natnet import build
@@ -86,6 +86,15 @@ def parse_figures() -> None:
                 f"parse_frame_bodies {fast[0]:6.1f} / {fast[1]:6.1f}   "
                 f"parse_frame {full[0]:6.1f} / {full[1]:6.1f}"
             )
+            if bodies == 1:
+                us = round(fast[0], 1)
+                figure(
+                    f"NatNet {version[0]}.{version[1]} client parse per 1-body frame (median)",
+                    us,
+                    "us",
+                    "<= 20 us",
+                    us <= 20,
+                )
 
 
 def settings(port: int) -> Any:
@@ -167,6 +176,7 @@ async def latency_figure() -> None:
         f"median {q(to_mailbox, 0.5):.0f} us, p99 {q(to_mailbox, 0.99):.0f} us; "
         f"sendto -> wait_pose() returns median {q(to_task, 0.5):.0f} us, p99 {q(to_task, 0.99):.0f} us"
     )
+    figure("NatNet datagram -> wait_pose() on loopback p99", round(q(to_task, 0.99)), "us")
 
 
 def main() -> None:

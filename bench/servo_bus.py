@@ -30,7 +30,7 @@ import time
 from typing import Any
 
 import numpy as np
-from _host import speed_line
+from _host import figure, speed_line
 
 from drivers.dynamixel import factory
 from teleopd.clock import MonotonicClock, realtime_event_loop
@@ -84,14 +84,15 @@ async def back_to_back(bus: Any, clock: MonotonicClock, seconds: float) -> None:
         await bus.write_goals(goal)
         stamps.append(clock.now())
     periods = np.diff(stamps).tolist()
-    print(
-        f"back-to-back: {len(periods) / (stamps[-1] - stamps[0]):.0f} cycles/s; {percentiles_us(periods)}; "
-        f"invalid readings {invalid}"
-    )
+    rate = len(periods) / (stamps[-1] - stamps[0])
+    print(f"back-to-back: {rate:.0f} cycles/s; {percentiles_us(periods)}; invalid readings {invalid}")
+    figure("servo bus read + write back to back (5 servos)", round(rate), "cycles/s", ">= 1000", rate >= 1000)
 
 
-async def paced(bus: Any | None, clock: MonotonicClock, seconds: float, rate_hz: float) -> tuple[float, int]:
-    """Run ticks on absolute deadlines; returns (loop-thread CPU seconds, ticks)."""
+async def paced(
+    bus: Any | None, clock: MonotonicClock, seconds: float, rate_hz: float
+) -> tuple[float, int, float]:
+    """Run ticks on absolute deadlines; returns (loop-thread CPU seconds, ticks, achieved rate [Hz])."""
     goal = np.zeros(5)
     period = 1.0 / rate_hz
     n = int(seconds * rate_hz)
@@ -119,14 +120,15 @@ async def paced(bus: Any | None, clock: MonotonicClock, seconds: float, rate_hz:
             skipped += behind
             k += behind
     cpu = LOOP_BUSY.seconds - busy0
+    periods = np.diff(starts).tolist()
+    achieved = len(periods) / (starts[-1] - starts[0])
     if bus is not None:
-        periods = np.diff(starts).tolist()
         print(
-            f"paced at {rate_hz:.0f} Hz: achieved {len(periods) / (starts[-1] - starts[0]):.0f} Hz; "
+            f"paced at {rate_hz:.0f} Hz: achieved {achieved:.0f} Hz; "
             f"period {percentiles_us(periods)}; wake-up lateness {percentiles_us(lateness)}; "
             f"deadlines skipped {skipped}; invalid readings {invalid}"
         )
-    return cpu, n
+    return cpu, n, achieved
 
 
 class _LoopBusy:
@@ -172,15 +174,29 @@ async def main(seconds: float, rate_hz: float, sync_read: bool) -> None:
         kind = "FAST SYNC READ" if bus.uses_fast_sync_read else "SYNC READ"
         print(f"emulator pty {port}; hot-loop read: {kind}")
         await back_to_back(bus, clock, seconds)
-        base_cpu, base_n = await paced(None, clock, seconds, rate_hz)
+        base_cpu, base_n, _ = await paced(None, clock, seconds, rate_hz)
         busy = []
+        rates = []
         for _ in range(3):
-            cpu, n = await paced(bus, clock, seconds, rate_hz)
+            cpu, n, achieved = await paced(bus, clock, seconds, rate_hz)
             busy.append((cpu / n - base_cpu / base_n) * 1e6)
+            rates.append(achieved)
         print(
             f"event-loop busy time per tick (callbacks' wall time; read + write_goals, minus pacing alone): "
             f"median {statistics.median(busy):.1f} us over 3 runs ({', '.join(f'{b:.1f}' for b in busy)}); "
             f"pacing alone {base_cpu / base_n * 1e6:.1f} us per tick"
+        )
+        worst = min(rates)
+        figure(
+            f"servo bus paced at {rate_hz:g} Hz (worst of 3)",
+            round(worst),
+            "Hz",
+            f">= {0.99 * rate_hz:g} Hz",
+            worst >= 0.99 * rate_hz,
+        )
+        busy_us = round(statistics.median(busy), 1)
+        figure(
+            "servo bus event-loop busy time per tick (median of 3)", busy_us, "us", "<= 50 us", busy_us <= 50
         )
         s = bus.statistics()
         print(

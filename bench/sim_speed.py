@@ -12,7 +12,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _host import speed_line
+from _host import figure, speed_line
 
 from teleopd.config import resolve_scenario
 from teleopd.runner import run_simulation
@@ -38,6 +38,14 @@ def main() -> None:
             print(
                 f"{r.sim_duration_s:.1f} s simulated in {wall:.2f} s wall (incl. start-up): "
                 f"x{r.sim_duration_s / wall:.1f} real time; loop only x{r.sim_duration_s / r.wall_s:.1f}"
+            )
+            speed = round(r.sim_duration_s / r.wall_s, 2)
+            figure(
+                f"simulated mission speed ({args.duration:g} s, loop only)",
+                speed,
+                "x real time",
+                ">= x10",
+                speed >= 10,
             )
 
 

@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _host import speed_line
+from _host import figure, speed_line
 
 from teleopd.errors import TeleopdError
 from teleopd.service.client import request
@@ -120,9 +120,15 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def summary(label: str, samples: list[tuple[float, float, float]]) -> None:
+def summary(label: str, samples: list[tuple[float, float, float]], goals: bool = False) -> None:
+    """Print the phase's rates; ``goals``: also as figures against the flood goals (haptic mean >= 495 Hz,
+    setpoints mean >= 248/s)."""
     if not samples:
         print(f"{label}: no status sample answered")
+        if goals:
+            figure(
+                "haptic rate during the socket flood (mean)", None, "no status sample answered", ">= 495 Hz"
+            )
         return
     h = [s[0] for s in samples]
     c = [s[1] for s in samples]
@@ -131,6 +137,11 @@ def summary(label: str, samples: list[tuple[float, float, float]]) -> None:
         f"{label}: {len(samples)} samples; haptic min {min(h):.1f} mean {sum(h) / len(h):.1f} Hz; "
         f"control min {min(c):.1f} Hz; setpoints min {min(sp):.1f} mean {sum(sp) / len(sp):.1f} /s"
     )
+    if goals:
+        h_mean = round(sum(h) / len(h), 1)
+        sp_mean = round(sum(sp) / len(sp), 1)
+        figure("haptic rate during the socket flood (mean)", h_mean, "Hz", ">= 495 Hz", h_mean >= 495)
+        figure("setpoints during the socket flood (mean)", sp_mean, "/s", ">= 248/s", sp_mean >= 248)
 
 
 def hold_idle(path: str, ready: Any, release: Any) -> None:
@@ -222,7 +233,8 @@ def main() -> int:
             f"flood: {count} connect/close in {took_s:.1f} s = {count / took_s:.0f}/s "
             f"({errors} connect errors)"
         )
-        summary("during the flood", samples)
+        summary("during the flood", samples, goals=True)
+        figure("socket flood rate (connect/close by one unpaced client)", round(count / took_s), "/s")
         print(f"  daemon CPU {flood_cpu:.0f} % of a core")
         summary("quiet after the flood", watch(sock, args.quiet_s))
 
@@ -249,8 +261,22 @@ def main() -> int:
         cli = [sys.executable, "-m", "teleopd"]
         took, rc, last = timed_cli([*cli, "ctl", "hold", *common], env)
         print(f"  teleopd ctl hold: {took:.2f} s wall (interpreter start-up included), exit {rc}: {last}")
+        figure(
+            f"`teleopd ctl hold` with {args.idle} idle connections",
+            round(took, 2),
+            "s wall",
+            "<= 1 s",
+            took <= 1.0 and rc == 0,
+        )
         took, rc, last = timed_cli([*cli, "stop", *common], env)
         print(f"  teleopd stop: {took:.2f} s wall, exit {rc}: {last}")
+        figure(
+            f"`teleopd stop` with {args.idle} idle connections",
+            round(took, 2),
+            "s wall",
+            "<= 1 s",
+            took <= 1.0 and rc == 0,
+        )
         release.set()
         daemon.wait(30.0)
         print(f"daemon exit {daemon.returncode}")

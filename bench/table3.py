@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from _host import figure, speed_line
 
 from teleopd.config import resolve_scenario
 from teleopd.record.reader import read_run, series
@@ -69,6 +70,10 @@ class Figures:
     early_detections: int
     delay_after_release_s: float | None
     """t_e - t_release of the first detection at or after the release [s] (None: none)."""
+    takeover_thrust_deviation: float | None
+    """Largest |thrust - m^ g| / m^ g over the first second after the take-over (the report's)."""
+    takeover_altitude_change_m: float | None
+    """Altitude change over the first 2 s after the take-over [m] (the report's)."""
 
 
 def fly(case: str, seed: int, out_dir: str) -> tuple[str, int, Figures]:
@@ -96,6 +101,8 @@ def fly(case: str, seed: int, out_dir: str) -> tuple[str, int, Figures]:
         r.detection_delay_s,
         r.detections_before_release,
         after,
+        r.takeover_thrust_deviation,
+        r.takeover_altitude_change_m,
     )
     return case, seed, figures
 
@@ -203,7 +210,120 @@ def main() -> None:
         ]
         header = ["scenario, trigger", "first [ms]", "after release [ms]", "early (total)", "seeds with one"]
         print(table(header, rows))
+    print()
+    headline(results, seeds)
+
+
+def _defined(values: list[float | None]) -> list[float]:
+    return [v for v in values if v is not None and math.isfinite(v)]
+
+
+def headline(results: dict[str, dict[int, Figures]], seeds: list[int]) -> None:
+    """The figures bench/run_all.py puts in docs/benchmarks.md, against issue 12's and 14's goals."""
+    n = f"seeds 0-{seeds[-1]}"
+    base = results.get("baseline")
+    if base is not None:
+        b = _defined([base[s].overshoot_m for s in seeds])
+        if b:
+            figure(f"Table III baseline overshoot, median ({n})", round(statistics.median(b), 3), "m")
+        for case, goal in (("keep", 0.75), ("zero", None), ("rebase", 0.30)):
+            if case not in results:
+                continue
+            o = _defined([results[case][s].overshoot_m for s in seeds])
+            rat = _defined([ratio(results[case][s], base[s]) for s in seeds])
+            if o:
+                figure(
+                    f"Table III proposed ({case}) overshoot, median ({n})",
+                    round(statistics.median(o), 3),
+                    "m",
+                )
+            if rat:
+                med, worst = round(statistics.median(rat), 3), round(max(rat), 3)
+                g = f"<= {goal}" if goal is not None else ""
+                figure(
+                    f"ratio proposed ({case}) / baseline, median ({n})",
+                    med,
+                    "",
+                    g,
+                    med <= goal if goal is not None else None,
+                )
+                figure(
+                    f"ratio proposed ({case}) / baseline, worst seed ({n})",
+                    worst,
+                    "",
+                    g,
+                    worst <= goal if goal is not None else None,
+                )
+    if "keep" in results and "rebase" in results:
+        tk = _defined([results["keep"][s].recovery_tilt_rad for s in seeds])
+        tr = _defined([results["rebase"][s].recovery_tilt_rad for s in seeds])
+        if tk and tr:
+            figure(
+                f"largest tilt in the recovery, rebase vs keep ({n})",
+                f"{math.degrees(max(tr)):.1f} vs {math.degrees(max(tk)):.1f}",
+                "deg",
+                "rebase <= keep",
+                max(tr) <= max(tk) + 1e-9,
+            )
+        err = _defined([results["rebase"][s].final_error_m for s in seeds])
+        if err:
+            figure(
+                f"rebase: error at t_e + T_e, worst ({n})",
+                round(1e3 * max(err), 1),
+                "mm",
+                "<= 50 mm",
+                max(err) <= 0.05,
+            )
+    for case in ("decrease", "keep"):
+        if case in results:
+            d = _defined([results[case][s].delay_after_release_s for s in seeds])
+            trig = "decrease" if case == "decrease" else "norm"
+            if d:
+                figure(
+                    f"detection delay after the release, trigger {trig}, median / worst ({n})",
+                    f"{1e3 * statistics.median(d):.0f} / {1e3 * max(d):.0f}",
+                    "ms",
+                    "<= 40 ms",
+                    max(d) <= 0.040,
+                )
+    for case in ("decrease", "hard decrease", "hard norm"):
+        if case in results:
+            early = sum(results[case][s].early_detections for s in seeds)
+            label = {
+                "decrease": "standard pull, decrease",
+                "hard decrease": "hard pull, decrease",
+                "hard norm": "hard pull, norm",
+            }[case]
+            goal = "0" if "decrease" in case else ""
+            figure(
+                f"detections before the release ({label}, {n})", early, "", goal, early == 0 if goal else None
+            )
+    for case in ("baseline", "keep", "decrease"):
+        if case in results:
+            th = _defined([results[case][s].takeover_thrust_deviation for s in seeds])
+            alt = _defined([results[case][s].takeover_altitude_change_m for s in seeds])
+            if th:
+                worst = max(th)
+                figure(
+                    f"take-over: thrust in its first second vs m^ g, worst ({case}, {n})",
+                    round(100 * worst, 1),
+                    "%",
+                    "<= 15 %",
+                    worst <= 0.15,
+                )
+            if alt:
+                worst = max(abs(a) for a in alt)
+                figure(
+                    f"take-over: altitude change over 2 s, worst ({case}, {n})",
+                    round(100 * worst, 1),
+                    "cm",
+                    "<= 5 cm",
+                    worst <= 0.05,
+                )
+            break
 
 
 if __name__ == "__main__":
+    print(speed_line("before"))
     main()
+    print(speed_line("after"))

@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _host import speed_line
+from _host import figure, speed_line
 
 CASES: dict[str, tuple[bool, list[str]]] = {
     "quiet-none": (False, []),
@@ -197,6 +197,35 @@ def show(world: str, case: str, r: dict[str, Any]) -> None:
         f"{r['gc_max_pause_generation']}), {r['gc_collections']} collections, {r['gc_full_collections']} full"
         f"{'; ' + bus_text if bus_text else ''}"
     )
+    h = r["tasks"]["haptic"]
+    fifo_loaded = case.startswith("load-fifo")
+    rate = round(h["rate_hz"], 1)
+    p99_ms = round(h["lateness_p99_s"] * 1e3, 2)
+    share = round(100.0 * h["overruns"] / max(1, h["ticks"] + h["overruns"]), 2)
+    tag = f"{world} world, {case}"
+    # The goals hold for the fifo cases under load; the others are the comparison.
+    figure(
+        f"haptic rate ({tag})",
+        rate,
+        "Hz",
+        ">= 499 Hz" if fifo_loaded else "",
+        rate >= 499 if fifo_loaded else None,
+    )
+    figure(
+        f"haptic lateness p99 ({tag})",
+        p99_ms,
+        "ms",
+        "<= 0.3 ms" if fifo_loaded else "",
+        p99_ms <= 0.3 if fifo_loaded else None,
+    )
+    figure(
+        f"haptic overruns ({tag})",
+        share,
+        "%",
+        "<= 0.1 %" if fifo_loaded else "",
+        share <= 0.1 if fifo_loaded else None,
+    )
+    figure(f"longest GC pause ({tag})", round(r["gc_max_pause_s"] * 1e3, 2), "ms")
 
 
 def main() -> None:

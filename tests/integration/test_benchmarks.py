@@ -3,6 +3,7 @@ figures belong to the benchmarks themselves, design rule on benchmarks)."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -53,3 +54,40 @@ def test_a_benchmark_given_too_few_ticks_says_which_argument_and_the_least_it_ta
     )
     assert done.returncode == 2
     assert "--ticks: found 5, expected at least 102" in done.stderr
+
+
+def test_run_all_writes_one_row_per_figure_with_its_goal_verdict_host_line_and_commit(tmp_path: Path) -> None:
+    out = tmp_path / "benchmarks.md"
+    done = subprocess.run(
+        [sys.executable, str(BENCH / "run_all.py"), "--quick", "--only", "control_step", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = [ln for ln in out.read_text().splitlines() if ln.startswith("| `control_step.py`")]
+    assert len(rows) == 2, out.read_text()
+    full = next(r for r in rows if "full step median" in r)
+    cells = [c.strip() for c in full.strip("|").split("|")]
+    assert cells[2] == "<= 100 us"
+    value = float(cells[3].removesuffix(" us"))
+    assert cells[4] == ("met" if value <= 100 else "**not met**")
+    assert re.fullmatch(r"loop \d+ -> \d+ ms, sleep late p99 [\d.]+ ms", cells[5])
+    assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d UTC, [0-9a-f]+(\+changes)?, quick", cells[6])
+    stored = json.loads(out.with_suffix(".json").read_text())
+    assert [r["script"] for r in stored] == ["control_step.py"]
+    assert {f["name"] for f in stored[0]["figures"]} == {
+        "control tick median",
+        "full step median (control + 1 haptic)",
+    }
+
+
+def test_run_all_refuses_an_unknown_benchmark_name_and_lists_the_known_ones(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, str(BENCH / "run_all.py"), "--only", "nope", "--out", str(tmp_path / "b.md")],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2
+    assert "--only: unknown nope; expected some of control_step" in done.stderr
+    assert not (tmp_path / "b.md").exists()
