@@ -67,7 +67,7 @@ detector:                          # eq. (16): Kalman filter over the detection 
   threshold_n_s: 7.5               # f_dot threshold (Table II's 7.50, read as N/s: method.md item 12)
   trigger: decrease                # what meets the threshold: decrease (not eq. (16) as printed: -(f^ . f_dot^)/||f^||, the rate at which the force's norm falls) | norm (eq. (16): ||f_dot^||, a rising force fires it too). decrease: same t_e as norm on the standard plug pull (delay 59-63 ms vs 59-62 ms, seeds 0-9) and no detection before the release on a hard pull (norm: 10 of 10 seeds fire 7.1-7.4 s early, mid-pull): bench/table3.py
   measurement_noise_n: 0.2         # R = this^2: std of the detection observer's force in hover
-  rate_process_noise_n2_s3: 10.0   # spectral density of the white noise driving the force rate (tuned: README)
+  rate_process_noise_n2_s3: 20.0   # spectral density of the white noise driving the force rate, tuned on the simulated mission (docs/method.md "Detection delay", bench/detection.py): 20 detects ~6 ms sooner than 10 (seeds 0-1: 52 ms vs 56-60 ms) with the 60 s hover's largest trigger statistic 2x under the threshold (seed 0: 3.8 N/s; 10: 2.7 N/s); 40 / 80 gain 4-8 ms more for a 1.7x / 1.6x margin
   rearm_below_n_s: 3.75            # the detector (re-)arms once the rate norm has stayed below this ...
   arm_after_quiet_s: 1.0           # ... for this long in nominal: at start-up (observers settling) and after a detection
 
@@ -101,7 +101,7 @@ haptic:
 
 mocap_filter:                      # constant-velocity Kalman filter on the mocap position -> p, v
   position_noise_m: 0.0002         # std of one mocap position sample (a calibrated OptiTrack rigid body)
-  acceleration_psd_m2_s3: 2.0      # spectral density of the white acceleration; lower: less velocity noise, more lag
+  acceleration_psd_m2_s3: 2.0      # spectral density of the white acceleration; lower: less velocity noise, more lag. 0.5 would cut the velocity noise the detection observer amplifies (and the take-over's thrust noise: seed 3 13.2 % of m^ g instead of 15.9 %) but tightens gate_sigma's gate so that a touchdown at landing speed is rejected as a bad frame (a re-acquisition on the ground): not changed until the gate has its own acceleration bound
   gate_sigma: 5.0                  # a pose whose innovation exceeds this many std of its predicted spread is rejected (the filter holds its prediction; mocap_pose_rejected). At 120 Hz with the values above: 4.6 mm; chi(3 dof) > 5 by chance: once in ~9 min of poses
   max_speed_m_s: 5.0               # a pose implying a faster motion from the last estimate is rejected [m/s] (a UAM in a mocap room: recoveries < 1.5 m/s, operator v_max 0.4 m/s)
   max_accel_m_s2: 20.0             # a pose whose innovation beyond the estimate's own spread implies a larger acceleration is rejected [m/s^2] (~2 g; bounds the gate after lost frames)
