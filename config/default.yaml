@@ -244,3 +244,7 @@ service:                           # teleopd as a daemon (teleopd start/stop/sta
     cpus: []                       # CPU numbers the loops' threads run on (sched_setaffinity), e.g. [2, 3]; empty: every CPU. Isolate them (isolcpus=) for the full effect
     lock_memory: false             # mlockall(MCL_CURRENT | MCL_FUTURE): no page fault inside a tick; needs LimitMEMLOCK=infinity (or CAP_IPC_LOCK)
     gc: default                    # default | freeze: after start-up the live objects are frozen out of the collector (gc.freeze) and the oldest generation's threshold raised so a full collection never runs inside a tick
+  foxglove:                        # live view: every recorded topic served over the Foxglove WebSocket protocol (same JSON schemas as the MCAP), with run, start and sim --realtime (never on virtual time)
+    enabled: false                 # off by default: a flight needs no live view; when on and the port cannot be bound, the flight goes on without it (logged, status foxglove.error)
+    host: 127.0.0.1                # address the server listens on: 127.0.0.1 for this machine only (an ssh tunnel), 0.0.0.0 to serve the ground network
+    port: 8765                     # TCP port (Foxglove's default): open ws://HOST:8765 in Foxglove (Open connection -> Foxglove WebSocket)

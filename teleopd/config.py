@@ -512,6 +512,14 @@ SCHEMA = Section(
                         "gc": choice(("default", "freeze")),
                     }
                 ),
+                # Issue 17: the live view over the Foxglove WebSocket protocol (teleopd.record.live).
+                "foxglove": Section(
+                    {
+                        "enabled": boolean(),
+                        "host": text(),
+                        "port": integer(positive=True, max=65535, unit="TCP port"),
+                    }
+                ),
             }
         ),
         # The simulated world's parameters: validated by drivers.sim (through teleopd.wiring).

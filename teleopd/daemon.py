@@ -84,6 +84,7 @@ from teleopd.messages import (
 )
 from teleopd.phase import Mode, Phase
 from teleopd.ports import Clock, Recorder
+from teleopd.record.live import FoxgloveLive, RecorderTee, disabled_status
 from teleopd.safety import is_fresh
 from teleopd.scheduler import Scheduler
 from teleopd.service import realtime
@@ -206,13 +207,18 @@ class Daemon:
         on_progress: Callable[[float], None] | None = None,
         hooks: ServiceHooks | None = None,
         before_ready: Callable[[], None] | None = None,
+        live: FoxgloveLive | None = None,
     ) -> None:
         """``before_ready``: called once the devices are open, just before READY (the service's
-        start-up settings that need the start-up done, e.g. ``service.realtime.gc``)."""
+        start-up settings that need the start-up done, e.g. ``service.realtime.gc``). ``live``: the
+        Foxglove live view (``service.foxglove``), offered every record after the recorder, closed
+        after it; its statistics are ``status()``'s ``foxglove``."""
         self.p = params
         self.dev = devices
         self.clock = clock
-        self.rec = recorder
+        self._recorder = recorder
+        self._live = live
+        self.rec: Recorder = recorder if live is None else RecorderTee(recorder, live)
         self.on_progress = on_progress
         self.hooks = hooks
         self._before_ready = before_ready
@@ -324,7 +330,7 @@ class Daemon:
         now = self.clock.now()
         out = self.last_control
         ap = self.dev.autopilot.status()
-        stats = _recorder_statistics(self.rec)
+        stats = _recorder_statistics(self._recorder)
         force = out.f_control_n if out is not None else None
         return {
             "ready": self.ready,
@@ -364,6 +370,7 @@ class Daemon:
             },
             "geofence": self._geofence_status(),
             "recording": stats,
+            "foxglove": disabled_status() if self._live is None else self._live.statistics().as_status(),
         }
 
     def _haptic_max_gap_s(self) -> float | None:
@@ -1168,7 +1175,7 @@ class Daemon:
 
     def _check_recorder(self) -> None:
         """A recorder that failed (a full disk) is reported once; the loops go on without it."""
-        stats = _recorder_statistics(self.rec)
+        stats = _recorder_statistics(self._recorder)
         error = stats.get("error") if stats else None
         if error and not self._recorder_error_reported:
             self._recorder_error_reported = True

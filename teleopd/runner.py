@@ -25,6 +25,7 @@ from teleopd.daemon import Daemon, ServiceHooks
 from teleopd.errors import TeleopdError
 from teleopd.messages import COMMAND_TIMEOUT_S, CONTROL_COMMANDS
 from teleopd.ports import Clock
+from teleopd.record.live import FoxgloveLive
 from teleopd.record.writer import McapRecorder
 from teleopd.service import realtime
 from teleopd.wiring import RuntimeParams, ServiceParams, build_devices, load_params
@@ -56,6 +57,25 @@ def _metadata(params: RuntimeParams, extra: dict[str, str]) -> dict[str, dict[st
     }
 
 
+def _start_live_view(params: RuntimeParams, clock: Clock) -> FoxgloveLive | None:
+    """The Foxglove live view when ``service.foxglove.enabled`` and the clock is real (``run``, ``start``,
+    ``sim --realtime``; a run on virtual time is faster than any viewer: None).
+
+    A server that cannot be bound (the port in use) does not stop the flight: it is logged as an error
+    naming ``service.foxglove.port`` and the fix, and ``status``'s ``foxglove.error`` shows it."""
+    fox = params.service.foxglove
+    if not fox.enabled or clock.is_virtual:
+        return None
+    live = FoxgloveLive(fox.host, fox.port)
+    try:
+        live.start()
+    except TeleopdError as exc:
+        _log.error("foxglove_unavailable", error=str(exc))
+    else:
+        _log.info("foxglove", address=f"ws://{fox.host}:{live.port}")
+    return live
+
+
 def _run(
     params: RuntimeParams,
     clock: Clock,
@@ -75,16 +95,23 @@ def _run(
     devices = build_devices(params, clock, seed)
     recorder = McapRecorder(out, queue_size=params.recorder_queue_size)
     recorder.start(_metadata(params, {"seed": str(seed), **extra_meta}))
+    live = _start_live_view(params, clock)
     hooks = service.hooks if service is not None else None
-    daemon = Daemon(
-        params,
-        devices,
-        clock,
-        recorder,
-        on_progress=progress,
-        hooks=hooks,
-        before_ready=functools.partial(realtime.freeze_gc, rt) if apply_realtime else None,
-    )
+    try:
+        daemon = Daemon(
+            params,
+            devices,
+            clock,
+            recorder,
+            on_progress=progress,
+            hooks=hooks,
+            before_ready=functools.partial(realtime.freeze_gc, rt) if apply_realtime else None,
+            live=live,
+        )
+    except BaseException:
+        if live is not None:
+            live.close()
+        raise
     _log.info(
         "starting",
         mode=params.mode.value,
@@ -152,6 +179,9 @@ def _run(
             recorder.close()
         except TeleopdError as exc:
             daemon.recording_error = daemon.recording_error or str(exc)
+        finally:
+            if live is not None:
+                live.close()
     summary = daemon.summary()
     stats = recorder.statistics()
     _log.info(

@@ -53,6 +53,17 @@ class RealtimeParams:
 
 
 @dataclass(frozen=True)
+class FoxgloveParams:
+    """The live view (config ``service.foxglove``; served by teleopd.record.live on the real clock)."""
+
+    enabled: bool
+    host: str
+    """Address the WebSocket server listens on."""
+    port: int
+    """Its TCP port (1..65535)."""
+
+
+@dataclass(frozen=True)
 class ServiceParams:
     """The daemon's service settings (config ``service``); empty strings mean "the documented default"."""
 
@@ -69,6 +80,7 @@ class ServiceParams:
     start_timeout_s: float
     stop_timeout_s: float
     realtime: RealtimeParams
+    foxglove: FoxgloveParams
 
 
 @dataclass(frozen=True)
@@ -237,8 +249,9 @@ def build_params(raw: RawConfig) -> RuntimeParams:
         recorder_queue_size=v["recorder"]["queue_size"],
         homing_warn_after_s=hap["homing_warn_after_s"],
         service=ServiceParams(
-            **{k: x for k, x in v["service"].items() if k != "realtime"},
+            **{k: x for k, x in v["service"].items() if k not in ("realtime", "foxglove")},
             realtime=RealtimeParams(**v["service"]["realtime"]),
+            foxglove=FoxgloveParams(**v["service"]["foxglove"]),
         ),
         sim=sim_params(raw),
         console_actions=tuple(

@@ -242,6 +242,16 @@ def _encode_exact(t_s: float, message: Mapping[str, object], where: str) -> tupl
     return _JSON.encode(body).encode(), encoder.nonfinite
 
 
+def encode_message(t_s: float, message: Mapping[str, object], where: str) -> tuple[bytes, int]:
+    """One message -> (the JSON bytes the recording holds, number of non-finite floats written as null).
+
+    The encoder of the recorder's messages, for the other sinks of the same records (the live view,
+    :mod:`teleopd.record.live`): ``t_s`` must be a finite float >= 0; raises TypeError naming the field
+    (``where`` and its path) for a value that cannot be recorded. Not for the hot loop (~2.5 us).
+    """
+    return _encode_message(t_s, message, where)
+
+
 _topic_of = itemgetter(0)
 
 
