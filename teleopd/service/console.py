@@ -182,7 +182,8 @@ def render_status(status: Mapping[str, Any], width: int) -> list[str]:
     rate's norm against the threshold [N/s] with a bar, device health (with each non-ok device's error),
     per-task rate [Hz], lateness p50/p99 [ms] and overruns, the real-time settings in effect (policy,
     priority, CPUs, memory locked, GC frozen) with the longest gap between two haptic ticks [ms], the
-    recording (path, size [MB]). Pure.
+    recording (path, size [MB]), and the Foxglove live view when it is enabled (address, clients, messages
+    sent and dropped, why it is not serving). Pure.
     """
     width = max(1, int(width))
     lines = [
@@ -265,6 +266,15 @@ def render_status(status: Mapping[str, Any], width: int) -> list[str]:
         )
     else:
         lines.append("recording ?")
+    fox = status.get("foxglove")
+    if isinstance(fox, Mapping) and fox.get("enabled") is True:
+        error = fox.get("error")
+        lines.append(
+            f"foxglove {_word(fox.get('address')) if fox.get('address') else 'NOT SERVING'}  "
+            f"clients {_fmt(fox.get('clients'), '.0f')}  sent {_fmt(fox.get('sent'), '.0f')}  "
+            f"dropped {_fmt(fox.get('dropped'), '.0f')}"
+            + (f"  ERROR {error}" if isinstance(error, str) and error else "")
+        )
     return [line[:width] for line in lines]
 
 

@@ -63,6 +63,15 @@ STATUS: dict[str, Any] = {
         "bytes": 12_345_678,
         "error": None,
     },
+    "foxglove": {
+        "enabled": True,
+        "address": "ws://127.0.0.1:8765",
+        "clients": 2,
+        "subscriptions": 5,
+        "sent": 12345,
+        "dropped": 7,
+        "error": None,
+    },
 }
 
 
@@ -86,8 +95,18 @@ def test_render_status_shows_every_field_of_a_full_status() -> None:
         "control           249.8    0.120    1.100         3",
         "recording /var/lib/teleopd/teleopd-20261217T031500Z.mcap  12.3 MB",
         "realtime fifo 50  cpus 2,3  mlock yes  gc frozen yes  haptic max gap 2.13 ms",
+        "foxglove ws://127.0.0.1:8765  clients 2  sent 12345  dropped 7",
     ]:
         assert expected in text, expected
+
+
+def test_the_foxglove_line_shows_why_the_live_view_is_not_serving_and_nothing_when_disabled() -> None:
+    error = "service.foxglove.port: cannot serve the live view on 127.0.0.1:8765 (in use)"
+    failed = {**STATUS, "foxglove": {**STATUS["foxglove"], "address": "", "clients": 0, "error": error}}
+    line = next(ln for ln in render_status(failed, 300) if ln.startswith("foxglove"))
+    assert line.startswith("foxglove NOT SERVING  clients 0") and line.endswith(f"ERROR {error}")
+    disabled = {**STATUS, "foxglove": {"enabled": False}}
+    assert not any(ln.startswith("foxglove") for ln in render_status(disabled, 300))
 
 
 def test_the_rate_bar_fills_in_proportion_and_marks_the_threshold() -> None:
