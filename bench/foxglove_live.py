@@ -1,0 +1,278 @@
+"""Benchmark: what the Foxglove live view costs the loops (issue 17 item 3).
+
+``teleopd run`` (``run_daemon``: the embedded simulated world on the real clock, as ``sim --realtime``
+flies it) for ``--duration`` s, in these cases, each in a child process of its own (a fresh interpreter):
+
+* ``off``: ``service.foxglove.enabled: false`` (the reference);
+* ``idle``: the live view on, no client;
+* ``watch``: one client subscribed to every topic, reading everything for the whole run (live use);
+* ``churn``: a client that connects, subscribes to every topic, reads for ``--hold`` s and disconnects
+  (alternately cleanly and by dropping the TCP connection), again and again for the whole run.
+
+The clients run in this (parent) process, with the ``websockets`` library and the ``foxglove.sdk.v1``
+subprotocol, so their work is not on the daemon's interpreter (they still share the machine's cores).
+Per case: the haptic and control tasks' rate over the whole run, wake-up lateness p50/p99/max over every
+tick (the scheduler's window is made large enough), overruns, the longest gap between two ticks; the live
+view's messages sent and dropped (teleopd's queue) and the client's rounds and frames received. Figures
+cover the whole run, its first ticks included. Asserts nothing (design: benchmarks measure and print).
+
+Usage: ``python bench/foxglove_live.py [--duration S] [--hold S] [--cases off,idle,watch,churn]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import functools
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from _host import speed_line
+
+CASES: dict[str, tuple[bool, str]] = {
+    "off": (False, "none"),
+    "idle": (True, "none"),
+    "watch": (True, "watch"),
+    "churn": (True, "churn"),
+}
+"""Case name -> (service.foxglove.enabled, what the client does)."""
+
+SUBPROTOCOL = "foxglove.sdk.v1"
+
+
+def child(spec: dict[str, Any], duration_s: float) -> dict[str, Any]:
+    """One case, in this (child) process: run the daemon, return its figures."""
+    import teleopd.daemon
+    import teleopd.runner
+    from teleopd.scheduler import Scheduler
+
+    teleopd.daemon.Scheduler = functools.partial(Scheduler, window=2**21)  # type: ignore[misc]
+    views: list[Any] = []
+    real_start = teleopd.runner._start_live_view
+
+    def start_live_view(params: Any, clock: Any) -> Any:  # keep the live view for its counters
+        view = real_start(params, clock)
+        views.append(view)
+        return view
+
+    teleopd.runner._start_live_view = start_live_view  # type: ignore[assignment]
+    with tempfile.TemporaryDirectory() as d:
+        overrides = [*spec["overrides"], f"service.control_socket={Path(d) / 'control.sock'}"]
+        t0 = time.perf_counter()
+        out = Path(d) / "run.mcap"
+        result = teleopd.runner.run_daemon(overrides=overrides, out=out, duration_s=duration_s)
+        wall = time.perf_counter() - t0
+    tasks = result.summary["tasks"]
+    live = views[0].statistics() if views and views[0] is not None else None
+    return {
+        "tasks": {
+            name: {
+                k: tasks[name][k]
+                for k in (
+                    "rate_hz",
+                    "target_hz",
+                    "ticks",
+                    "lateness_p50_s",
+                    "lateness_p99_s",
+                    "lateness_max_s",
+                    "overruns",
+                    "max_gap_s",
+                )
+            }
+            for name in ("haptic", "control")
+        },
+        "sent": None if live is None else live.sent,
+        "dropped": None if live is None else live.dropped,
+        "live_error": None if live is None else live.error,
+        "wall_s": wall,
+    }
+
+
+async def _session(port: int, hold_s: float, abrupt: bool, frames: list[int]) -> None:
+    """Connect, subscribe to every advertised topic, read for ``hold_s``, disconnect."""
+    import websockets
+
+    ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], open_timeout=2.0)
+    try:
+        channels: list[dict[str, Any]] = []
+        for _ in range(5):  # serverInfo, then advertise
+            message = json.loads(await asyncio.wait_for(ws.recv(), 2.0))
+            if message["op"] == "advertise":
+                channels = message["channels"]
+                break
+        subscriptions = [{"id": i, "channelId": c["id"]} for i, c in enumerate(channels)]
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+        end = time.monotonic() + hold_s
+        while (left := end - time.monotonic()) > 0:
+            with contextlib.suppress(TimeoutError):
+                if isinstance(await asyncio.wait_for(ws.recv(), left), bytes):
+                    frames[0] += 1
+    finally:
+        if abrupt:
+            ws.transport.abort()
+        else:
+
+            async def read_rest() -> None:
+                with contextlib.suppress(websockets.ConnectionClosed):
+                    async for _ in ws:
+                        pass
+
+            reader = asyncio.create_task(read_rest())
+            await ws.close()
+            await asyncio.wait_for(reader, 5.0)
+
+
+async def client(kind: str, port: int, duration_s: float, hold_s: float) -> dict[str, int]:
+    """The client side of a case: from the server's start, for about the daemon's ``duration_s`` (its
+    loops start a moment after the server; bounded rounds)."""
+    frames, rounds, failures = [0], 0, 0
+    for _ in range(600):  # the server comes up before the loops: wait for it (at most ~30 s)
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                break
+        except OSError:
+            time.sleep(0.05)
+    until = time.monotonic() + duration_s
+    if kind == "watch":
+        await _session(port, max(0.0, until - time.monotonic()), False, frames)
+        return {"rounds": 1, "frames": frames[0], "failures": 0}
+    for n in range(100_000):
+        if time.monotonic() + hold_s > until:
+            break
+        try:
+            await _session(port, hold_s, abrupt=n % 2 == 1, frames=frames)
+            rounds += 1
+        except (OSError, TimeoutError, json.JSONDecodeError):
+            failures += 1
+            await asyncio.sleep(0.05)
+    return {"rounds": rounds, "frames": frames[0], "failures": failures}
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def run_case(case: str, duration_s: float, hold_s: float) -> dict[str, Any]:
+    enabled, kind = CASES[case]
+    port = free_port()
+    overrides = [
+        f"service.foxglove.enabled={'true' if enabled else 'false'}",
+        f"service.foxglove.port={port}",
+    ]
+    spec = json.dumps({"overrides": overrides})
+    proc = subprocess.Popen(
+        [sys.executable, __file__, "--child", spec, "--duration", str(duration_s)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    clients: dict[str, int] = {}
+    try:
+        if kind != "none":
+            clients = asyncio.run(client(kind, port, duration_s, hold_s))
+        out, err = proc.communicate(timeout=duration_s + 120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    lines = [ln for ln in out.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise SystemExit(f"{case}: the daemon failed (exit {proc.returncode}):\n{err[-3000:]}")
+    return {**json.loads(lines[-1][len("RESULT ") :]), "client": clients}
+
+
+def show(case: str, r: dict[str, Any]) -> None:
+    parts = []
+    for name, t in r["tasks"].items():
+        parts.append(
+            f"{name} {t['rate_hz']:.1f} Hz p50 {t['lateness_p50_s'] * 1e3:.3f} "
+            f"p99 {t['lateness_p99_s'] * 1e3:.3f} max {t['lateness_max_s'] * 1e3:.2f} ms, "
+            f"overruns {t['overruns']}, max gap {t['max_gap_s'] * 1e3:.2f} ms"
+        )
+    print(f"{case:<6} " + " | ".join(parts))
+    c = r["client"]
+    live = "live view off" if r["sent"] is None else f"live view sent {r['sent']} dropped {r['dropped']}"
+    if r.get("live_error"):
+        live += f" ERROR {r['live_error']}"
+    client_text = (
+        f"; client: {c['rounds']} sessions, {c['frames']} frames received, {c['failures']} failed"
+        if c
+        else ""
+    )
+    print(f"{'':<6} {live}{client_text}")
+
+
+def _median(values: list[float]) -> float:
+    ordered = sorted(values)
+    mid = len(ordered) // 2
+    return ordered[mid] if len(ordered) % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
+
+
+def summarize(results: dict[str, list[dict[str, Any]]]) -> None:
+    """Per case, the median over the rounds of each task's rate, p99 lateness and overruns, and the
+    ratio of the p99 to the ``off`` case's (when it ran)."""
+    print("medians over the rounds (ratio of p99 to off's):")
+    reference = results.get("off")
+    for case, runs in results.items():
+        parts = []
+        for name in ("haptic", "control"):
+            rate = _median([r["tasks"][name]["rate_hz"] for r in runs])
+            p99 = _median([r["tasks"][name]["lateness_p99_s"] for r in runs])
+            overruns = _median([float(r["tasks"][name]["overruns"]) for r in runs])
+            ratio = ""
+            if reference:
+                p99_off = _median([r["tasks"][name]["lateness_p99_s"] for r in reference])
+                ratio = f" (x{p99 / p99_off:.2f})" if p99_off > 0 else ""
+            parts.append(f"{name} {rate:.1f} Hz p99 {p99 * 1e3:.3f} ms{ratio} overruns {overruns:.0f}")
+        sent = [r["sent"] for r in runs if r["sent"] is not None]
+        dropped = [r["dropped"] for r in runs if r["dropped"] is not None]
+        live = f"; sent {_median(sent):.0f} dropped {_median(dropped):.0f}" if sent else ""
+        print(f"  {case:<6} " + " | ".join(parts) + live)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=20.0, help="seconds each case runs the daemon")
+    parser.add_argument("--hold", type=float, default=0.3, help="seconds a churn session stays subscribed")
+    parser.add_argument("--cases", default=",".join(CASES), help="comma-separated: " + ", ".join(CASES))
+    parser.add_argument(
+        "--repeat", type=int, default=2, help="rounds of all the cases, interleaved (medians at the end)"
+    )
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child is not None:
+        print("RESULT " + json.dumps(child(json.loads(args.child), args.duration)))
+        return
+    cases = [c for c in args.cases.split(",") if c]
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        parser.error(f"--cases: unknown {', '.join(unknown)}; expected some of {', '.join(CASES)}")
+    load = os.getloadavg()
+    print(
+        f"machine: {os.cpu_count()} cores, shared with other jobs (load average {load[0]:.2f} {load[1]:.2f} "
+        f"{load[2]:.2f} at the start): the figures are indicative; compare the cases within this run"
+    )
+    print(speed_line("before"))
+    print(f"each case: teleopd run on the real clock (embedded sim world) for {args.duration:.0f} s")
+    results: dict[str, list[dict[str, Any]]] = {c: [] for c in cases}
+    for n in range(max(1, args.repeat)):
+        print(f"round {n + 1}")
+        for case in cases:
+            results[case].append(run_case(case, args.duration, args.hold))
+            show(case, results[case][-1])
+    print(speed_line("after"))
+    summarize(results)
+
+
+if __name__ == "__main__":
+    main()
