@@ -24,6 +24,11 @@ CASES = {
         ["--duration", "1", "--worlds", "embedded", "--cases", "quiet-none"],
         r"embedded quiet-none  \[none 0\] haptic [\d.]+ Hz p50 [\d.]+ p99 [\d.]+ max [\d.]+ ms, overruns \d+",
     ),
+    "foxglove_live.py": (
+        ["--duration", "1.5", "--cases", "off,churn", "--repeat", "1"],
+        r"churn\s+haptic [\d.]+ Hz p50 [\d.]+ p99 [\d.]+ max [\d.]+ ms, overruns \d+.*\n"
+        r"\s+live view sent \d+ dropped \d+; client: \d+ sessions",
+    ),
     "servo_bus.py": (["--seconds", "0.3"], r"event-loop busy time per tick .* median [\d.]+ us"),
     "autopilot_link.py": (
         ["--duration-s", "0.3", "--rates", "250", "--micro-n", "200"],
