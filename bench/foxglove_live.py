@@ -12,8 +12,12 @@ flies it) for ``--duration`` s, in these cases, each in a child process of its o
 The clients run in this (parent) process, with the ``websockets`` library and the ``foxglove.sdk.v1``
 subprotocol, so their work is not on the daemon's interpreter (they still share the machine's cores).
 Per case: the haptic and control tasks' rate over the whole run, wake-up lateness p50/p99/max over every
-tick (the scheduler's window is made large enough), overruns, the longest gap between two ticks; the live
-view's messages sent and dropped (teleopd's queue) and the client's rounds and frames received. Figures
+tick (the scheduler's window is made large enough), overruns, the longest gap between two ticks; the
+daemon process's CPU time (user + system, all its threads: the loops, the recorder's drain thread, the
+live view's drain thread and the SDK's server threads; the recorder's writer process is not counted),
+also per haptic tick, which depends less on what other jobs take from the shared cores than the rates do;
+the live view's messages sent and dropped (teleopd's queue) and the client's sessions, frames received
+and CPU time. Figures
 cover the whole run, its first ticks included. Asserts nothing (design: benchmarks measure and print).
 
 Usage: ``python bench/foxglove_live.py [--duration S] [--hold S] [--cases off,idle,watch,churn]``.
@@ -66,10 +70,10 @@ def child(spec: dict[str, Any], duration_s: float) -> dict[str, Any]:
     teleopd.runner._start_live_view = start_live_view  # type: ignore[assignment]
     with tempfile.TemporaryDirectory() as d:
         overrides = [*spec["overrides"], f"service.control_socket={Path(d) / 'control.sock'}"]
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), os.times()
         out = Path(d) / "run.mcap"
         result = teleopd.runner.run_daemon(overrides=overrides, out=out, duration_s=duration_s)
-        wall = time.perf_counter() - t0
+        wall, cpu1 = time.perf_counter() - t0, os.times()
     tasks = result.summary["tasks"]
     live = views[0].statistics() if views and views[0] is not None else None
     return {
@@ -93,6 +97,7 @@ def child(spec: dict[str, Any], duration_s: float) -> dict[str, Any]:
         "dropped": None if live is None else live.dropped,
         "live_error": None if live is None else live.error,
         "wall_s": wall,
+        "cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system),
     }
 
 
@@ -130,7 +135,7 @@ async def _session(port: int, hold_s: float, abrupt: bool, frames: list[int]) ->
             await asyncio.wait_for(reader, 5.0)
 
 
-async def client(kind: str, port: int, duration_s: float, hold_s: float) -> dict[str, int]:
+async def client(kind: str, port: int, duration_s: float, hold_s: float) -> dict[str, Any]:
     """The client side of a case: from the server's start, for about the daemon's ``duration_s`` (its
     loops start a moment after the server; bounded rounds)."""
     frames, rounds, failures = [0], 0, 0
@@ -176,10 +181,13 @@ def run_case(case: str, duration_s: float, hold_s: float) -> dict[str, Any]:
         stderr=subprocess.PIPE,
         text=True,
     )
-    clients: dict[str, int] = {}
+    clients: dict[str, Any] = {}
     try:
         if kind != "none":
+            cpu0 = os.times()
             clients = asyncio.run(client(kind, port, duration_s, hold_s))
+            cpu1 = os.times()
+            clients["cpu_s"] = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
         out, err = proc.communicate(timeout=duration_s + 120)
     finally:
         if proc.poll() is None:
@@ -205,11 +213,14 @@ def show(case: str, r: dict[str, Any]) -> None:
     if r.get("live_error"):
         live += f" ERROR {r['live_error']}"
     client_text = (
-        f"; client: {c['rounds']} sessions, {c['frames']} frames received, {c['failures']} failed"
+        f"; client: {c['rounds']} sessions, {c['frames']} frames received, {c['failures']} failed, "
+        f"its process {c['cpu_s']:.1f} s CPU"
         if c
         else ""
     )
-    print(f"{'':<6} {live}{client_text}")
+    per_tick = 1e6 * r["cpu_s"] / max(1, r["tasks"]["haptic"]["ticks"])
+    cpu = f"daemon process {r['cpu_s']:.1f} s CPU in {r['wall_s']:.1f} s ({per_tick:.0f} us per haptic tick)"
+    print(f"{'':<6} {cpu}; {live}{client_text}")
 
 
 def _median(values: list[float]) -> float:
@@ -234,6 +245,9 @@ def summarize(results: dict[str, list[dict[str, Any]]]) -> None:
                 p99_off = _median([r["tasks"][name]["lateness_p99_s"] for r in reference])
                 ratio = f" (x{p99 / p99_off:.2f})" if p99_off > 0 else ""
             parts.append(f"{name} {rate:.1f} Hz p99 {p99 * 1e3:.3f} ms{ratio} overruns {overruns:.0f}")
+        cpu = _median([r["cpu_s"] / r["wall_s"] for r in runs])
+        per_tick = _median([1e6 * r["cpu_s"] / max(1, r["tasks"]["haptic"]["ticks"]) for r in runs])
+        parts.append(f"daemon CPU {100 * cpu:.0f} % of a core, {per_tick:.0f} us per haptic tick")
         sent = [r["sent"] for r in runs if r["sent"] is not None]
         dropped = [r["dropped"] for r in runs if r["dropped"] is not None]
         live = f"; sent {_median(sent):.0f} dropped {_median(dropped):.0f}" if sent else ""
