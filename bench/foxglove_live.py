@@ -7,7 +7,9 @@ flies it) for ``--duration`` s, in these cases, each in a child process of its o
 * ``idle``: the live view on, no client;
 * ``watch``: one client subscribed to every topic, reading everything for the whole run (live use);
 * ``churn``: a client that connects, subscribes to every topic, reads for ``--hold`` s and disconnects
-  (alternately cleanly and by dropping the TCP connection), again and again for the whole run.
+  (alternately cleanly and by dropping the TCP connection), again and again for the whole run;
+* ``watch-all``: ``watch`` with ``service.foxglove.max_rate_hz: 10000`` (every message, no rate cap; the
+  other cases use the default cap, 50 messages a second per topic).
 
 The clients run in this (parent) process, with the ``websockets`` library and the ``foxglove.sdk.v1``
 subprotocol, so their work is not on the daemon's interpreter (they still share the machine's cores).
@@ -30,6 +32,7 @@ import asyncio
 import contextlib
 import functools
 import json
+import math
 import os
 import socket
 import subprocess
@@ -41,13 +44,14 @@ from typing import Any
 
 from _host import speed_line
 
-CASES: dict[str, tuple[bool, str]] = {
-    "off": (False, "none"),
-    "idle": (True, "none"),
-    "watch": (True, "watch"),
-    "churn": (True, "churn"),
+CASES: dict[str, tuple[bool, str, list[str]]] = {
+    "off": (False, "none", []),
+    "idle": (True, "none", []),
+    "watch": (True, "watch", []),
+    "churn": (True, "churn", []),
+    "watch-all": (True, "watch", ["service.foxglove.max_rate_hz=10000"]),
 }
-"""Case name -> (service.foxglove.enabled, what the client does)."""
+"""Case name -> (service.foxglove.enabled, what the client does, more overrides)."""
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 
@@ -161,6 +165,75 @@ async def client(kind: str, port: int, duration_s: float, hold_s: float) -> dict
     return {"rounds": rounds, "frames": frames[0], "failures": failures}
 
 
+READER_SCRIPT = """
+import asyncio, json, sys, websockets
+async def main(port):
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:
+        channels = []
+        while not channels:
+            channels = json.loads(await asyncio.wait_for(ws.recv(), 5.0)).get("channels", [])
+        ids = [c["id"] for c in channels if c["topic"] == "/force/estimate"]
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": ids[0]}]}))
+        try:
+            async for _ in ws:
+                pass
+        except websockets.ConnectionClosed:
+            pass
+asyncio.run(main(int(sys.argv[1])))
+"""
+"""A client in a process of its own that subscribes to /force/estimate and reads until the server closes."""
+
+
+def per_message_costs(n: int = 2000, repeats: int = 5) -> dict[str, float]:
+    """Best-of-``repeats`` cost per message [us] on this thread of: ``offer_nowait`` of a topic no client
+    subscribed to, ``offer_nowait`` of a subscribed one, and the drain thread's work (encode + hand to the
+    SDK, no rate cap) with one client reading in a process of its own."""
+    import numpy as np
+
+    from teleopd.record.live import FoxgloveLive
+
+    live = FoxgloveLive("127.0.0.1", 0, queue_size=n, drain_period_s=3600.0)  # drained by hand below
+    live.start()
+    message = {
+        "control_n": np.array([0.1, -0.2, 3.0]),
+        "detection_n": np.array([0.1, -0.2, 3.1]),
+        "rate_n_s": np.array([0.01, 0.02, -0.3]),
+        "rate_norm_n_s": 0.3,
+        "threshold_n_s": 7.5,
+    }
+    best = {"idle": math.inf, "subscribed": math.inf, "drain": math.inf}
+    reader: subprocess.Popen[bytes] | None = None
+    try:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for i in range(n):
+                live.offer_nowait("/phase", float(i), message)
+            best["idle"] = min(best["idle"], (time.perf_counter() - t0) / n)
+        reader = subprocess.Popen([sys.executable, "-c", READER_SCRIPT, str(live.port)])
+        for _ in range(200):
+            if live.statistics().clients == 1:
+                break
+            time.sleep(0.05)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for i in range(n):
+                live.offer_nowait("/force/estimate", float(i), message)
+            best["subscribed"] = min(best["subscribed"], (time.perf_counter() - t0) / n)
+            c0 = time.thread_time()  # CPU time: the drain yields the GIL (and so the CPU) every few messages
+            sent = live.drain(max_batch=n)
+            best["drain"] = min(best["drain"], (time.thread_time() - c0) / max(1, sent))
+            time.sleep(0.2)  # let the client read them
+    finally:
+        live.close()
+        if reader is not None:
+            try:
+                reader.wait(10.0)
+            except subprocess.TimeoutExpired:
+                reader.kill()
+                reader.wait()
+    return {k: 1e6 * v for k, v in best.items()}
+
+
 def free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
@@ -168,11 +241,12 @@ def free_port() -> int:
 
 
 def run_case(case: str, duration_s: float, hold_s: float) -> dict[str, Any]:
-    enabled, kind = CASES[case]
+    enabled, kind, more = CASES[case]
     port = free_port()
     overrides = [
         f"service.foxglove.enabled={'true' if enabled else 'false'}",
         f"service.foxglove.port={port}",
+        *more,
     ]
     spec = json.dumps({"overrides": overrides})
     proc = subprocess.Popen(
@@ -262,6 +336,7 @@ def main() -> None:
     parser.add_argument(
         "--repeat", type=int, default=2, help="rounds of all the cases, interleaved (medians at the end)"
     )
+    parser.add_argument("--skip-micro", action="store_true", help="leave out the per-message costs")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
@@ -277,6 +352,13 @@ def main() -> None:
         f"{load[2]:.2f} at the start): the figures are indicative; compare the cases within this run"
     )
     print(speed_line("before"))
+    if not args.skip_micro:
+        costs = per_message_costs()
+        print(
+            f"per message (best of 5 x 2000, /force/estimate): offer_nowait {costs['idle']:.2f} us with no "
+            f"subscriber, {costs['subscribed']:.2f} us subscribed (the loop's cost); the drain thread's "
+            f"encode + Channel.log {costs['drain']:.1f} us CPU (off the loop)"
+        )
     print(f"each case: teleopd run on the real clock (embedded sim world) for {args.duration:.0f} s")
     results: dict[str, list[dict[str, Any]]] = {c: [] for c in cases}
     for n in range(max(1, args.repeat)):

@@ -248,3 +248,4 @@ service:                           # teleopd as a daemon (teleopd start/stop/sta
     enabled: false                 # off by default: a flight needs no live view; when on and the port cannot be bound, the flight goes on without it (logged, status foxglove.error)
     host: 127.0.0.1                # address the server listens on: 127.0.0.1 for this machine only (an ssh tunnel), 0.0.0.0 to serve the ground network
     port: 8765                     # TCP port (Foxglove's default): open ws://HOST:8765 in Foxglove (Open connection -> Foxglove WebSocket)
+    max_rate_hz: 50.0              # most messages a second sent per topic (a plot needs no more; /events never thinned; the recording keeps every message); 10000: every message

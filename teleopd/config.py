@@ -518,6 +518,7 @@ SCHEMA = Section(
                         "enabled": boolean(),
                         "host": text(),
                         "port": integer(positive=True, max=65535, unit="TCP port"),
+                        "max_rate_hz": number(min=1.0, max=10_000.0, unit="Hz"),
                     }
                 ),
             }

@@ -66,7 +66,7 @@ def _start_live_view(params: RuntimeParams, clock: Clock) -> FoxgloveLive | None
     fox = params.service.foxglove
     if not fox.enabled or clock.is_virtual:
         return None
-    live = FoxgloveLive(fox.host, fox.port)
+    live = FoxgloveLive(fox.host, fox.port, max_rate_hz=fox.max_rate_hz)
     try:
         live.start()
     except TeleopdError as exc:

@@ -61,6 +61,8 @@ class FoxgloveParams:
     """Address the WebSocket server listens on."""
     port: int
     """Its TCP port (1..65535)."""
+    max_rate_hz: float
+    """Most messages a second sent per topic (the recording keeps every one) [Hz]."""
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ import collections
 import json
 import math
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, cast
@@ -62,6 +63,14 @@ _CLIENT_BACKLOG = 1024
 further behind loses its oldest messages in the SDK."""
 
 _SERVER_NAME = "teleopd"
+
+_NEVER_THINNED = frozenset({"/events"})
+"""Topics the rate cap never thins: rare messages, each of which matters (commands, faults, breaches)."""
+
+_YIELD_EVERY = 8
+"""Messages the drain thread hands over between two releases of the GIL (``time.sleep(0)``): at ~10-20 us
+a message, the loop thread waking meanwhile waits at most ~0.2 ms for the GIL instead of the interpreter's
+5 ms switch interval."""
 
 
 @dataclass(frozen=True)
@@ -143,16 +152,24 @@ class FoxgloveLive:
         host: str,
         port: int,
         *,
+        max_rate_hz: float = math.inf,
         queue_size: int = _QUEUE_SIZE,
         drain_period_s: float = _DRAIN_PERIOD_S,
     ) -> None:
+        """``max_rate_hz``: most messages a second per topic (``service.foxglove.max_rate_hz``; the
+        recording keeps every one); ``/events`` is never thinned."""
         if queue_size < 1:
             raise TeleopdError(f"live view: queue_size must be >= 1, found {queue_size}")
+        if not max_rate_hz > 0.0:
+            raise TeleopdError(f"live view: max_rate_hz must be > 0, found {max_rate_hz}")
         self._host = host
         self._port = port
         self._queue: collections.deque[tuple[str, float, Mapping[str, object]]] = collections.deque()
         self._queue_size = queue_size
         self._drain_period_s = drain_period_s
+        self._min_interval_s = 1.0 / max_rate_hz
+        self._next_s: dict[str, float] = {}
+        """Per topic: the daemon time before which a new message is not sent (the rate cap)."""
         self._lock = threading.Lock()  # the counters and the channel table
         self._sent = 0
         self._dropped = 0
@@ -217,14 +234,20 @@ class FoxgloveLive:
     def offer_nowait(self, topic: str, t_s: float, message: Mapping[str, object]) -> bool:
         """Queue ``message`` for the live view. Never blocks: safe in the hot loop.
 
-        Returns at once (True, nothing queued) when no client subscribed to ``topic``; False when refused
-        (not serving, or the queue full: counted in ``dropped``).
+        Returns at once (True, nothing queued) when no client subscribed to ``topic`` or when the topic's
+        last message was sent less than ``1 / max_rate_hz`` ago (daemon time); False when refused (not
+        serving, or the queue full: counted in ``dropped``).
         """
         if topic in self._idle:
+            return True
+        next_s = self._next_s.get(topic, -math.inf)
+        if t_s < next_s:  # within the rate cap's interval: not sent (the recording has it)
             return True
         queue = self._queue
         if self._accepting and len(queue) < self._queue_size:
             queue.append((topic, t_s, message))
+            if topic not in _NEVER_THINNED:  # (a NaN t_s sets no cap; the drain refuses it)
+                self._next_s[topic] = t_s + self._min_interval_s
             return True
         if self._accepting:
             with self._lock:
@@ -297,6 +320,8 @@ class FoxgloveLive:
                 continue
             channel.log(data, log_time=round(t_s * 1e9))
             sent += 1
+            if sent % _YIELD_EVERY == 0:
+                time.sleep(0)  # let the loop thread have the GIL (see _YIELD_EVERY)
         if sent or dropped:
             with self._lock:
                 self._sent += sent

@@ -27,7 +27,7 @@ CASES = {
     "foxglove_live.py": (
         ["--duration", "1.5", "--cases", "off,churn", "--repeat", "1"],
         r"churn\s+haptic [\d.]+ Hz p50 [\d.]+ p99 [\d.]+ max [\d.]+ ms, overruns \d+.*\n"
-        r"\s+live view sent \d+ dropped \d+; client: \d+ sessions",
+        r"\s+daemon process [\d.]+ s CPU .*; live view sent \d+ dropped \d+; client: \d+ sessions",
     ),
     "servo_bus.py": (["--seconds", "0.3"], r"event-loop busy time per tick .* median [\d.]+ us"),
     "autopilot_link.py": (

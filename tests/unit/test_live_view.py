@@ -73,6 +73,27 @@ def test_a_full_queue_refuses_offers_and_counts_them_dropped(live: FoxgloveLive)
     assert live.statistics().dropped == 2
 
 
+def test_the_rate_cap_queues_at_most_one_message_per_interval_per_topic_but_every_event() -> None:
+    # given a live view capped at 4 messages a second per topic, a client subscribed to /phase and /events
+    view = FoxgloveLive("127.0.0.1", 0, max_rate_hz=4.0, drain_period_s=NEVER_S)
+    view.start()
+    try:
+        subscribe(view, 1, "/phase")
+        subscribe(view, 1, "/events")
+        # when the loop offers /phase every 0.125 s for 2 s, and 5 events at one instant
+        for i in range(17):
+            assert view.offer_nowait("/phase", i * 0.125, {"phase": "nominal"})
+        for _ in range(5):
+            view.offer_nowait("/events", 1.0, {"event": "command"})
+        # then /phase is queued every 0.25 s (0, 0.25, ..., 2.0) and every event is queued
+        queued = [(topic, t_s) for topic, t_s, _ in view._queue]
+        assert [t for topic, t in queued if topic == "/phase"] == [i * 0.25 for i in range(9)]
+        assert sum(1 for topic, _ in queued if topic == "/events") == 5
+        assert view.statistics().dropped == 0  # thinned messages are not drops (the recording has them)
+    finally:
+        view.close()
+
+
 def test_a_topic_unsubscribed_while_queued_is_discarded_at_drain_not_sent(live: FoxgloveLive) -> None:
     subscribe(live, 1, "/phase")
     live.offer_nowait("/phase", 1.0, {"phase": "nominal"})
@@ -179,6 +200,7 @@ def test_the_live_view_starts_only_when_enabled_and_on_the_real_clock() -> None:
     disabled = load_params([], [])
     assert not disabled.service.foxglove.enabled
     assert (disabled.service.foxglove.host, disabled.service.foxglove.port) == ("127.0.0.1", 8765)
+    assert disabled.service.foxglove.max_rate_hz == 50.0
     assert _start_live_view(disabled, MonotonicClock()) is None
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
@@ -214,6 +236,8 @@ def test_a_port_in_use_at_start_up_leaves_a_degraded_live_view_and_no_exception(
         ("port", "'8765'", "an integer"),
         ("host", "''", "a non-empty string"),
         ("enabled", "yes please", "true or false"),
+        ("max_rate_hz", "0.5", "number in [1, 10000] Hz"),
+        ("max_rate_hz", "inf", "a finite number"),
     ],
 )
 def test_bad_foxglove_settings_are_errors_naming_the_key(
