@@ -17,7 +17,8 @@ counter of those, so teleopd cannot count them), and a client whose control queu
 ``dropped`` counts what teleopd itself refused or could not encode.
 
 The SDK's Rust log records go through Python's ``logging`` (taking the GIL on the SDK's threads): the SDK's
-log level is set to WARNING at start so that a client's connect, subscribe and disconnect log nothing.
+log level is set to WARNING at start so that a client's connect, subscribe and clean disconnect log
+nothing (a dropped connection logs one ERROR line, "Error receiving from client ...").
 """
 
 from __future__ import annotations
@@ -202,7 +203,9 @@ class FoxgloveLive:
             raise TeleopdError("live view: start() called twice or after close()")
         import foxglove
 
-        foxglove.set_log_level("WARNING")  # first call wins; see the module docstring
+        # First call wins (see the module docstring); it runs logging.basicConfig when the root logger has
+        # no handler yet (the CLI configures logging before, so only a bare run_daemon() gets one).
+        foxglove.set_log_level("WARNING")
         context = foxglove.Context()
         try:
             server = foxglove.start_server(
@@ -348,8 +351,10 @@ class FoxgloveLive:
         return channel
 
     def _recompute_idle(self) -> None:
-        wanted = self._subscriptions.topics()
+        """Called after every (un)subscription (the SDK's thread) and channel creation (the drain thread):
+        the subscriptions are read under the lock so that the last call always sets the newest state."""
         with self._lock:
+            wanted = self._subscriptions.topics()
             self._idle = frozenset(t for t in self._channels if t not in wanted)
 
 
