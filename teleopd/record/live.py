@@ -8,12 +8,15 @@ both through one :class:`RecorderTee`. The messages are the recorder's, encoded 
 own (Rust) threads and speaks the ``foxglove.sdk.v1`` WebSocket subprotocol.
 
 Never blocking the loops: :meth:`FoxgloveLive.offer_nowait` only appends a reference to a bounded deque
-(refused and counted when full) and returns at once for a topic that no client subscribed to. A drain
-thread, every ``_DRAIN_PERIOD_S``, encodes what is queued and hands it to the SDK (``Channel.log``, about
-2 us a message; it can take milliseconds when the SDK's threads contend for the GIL, which is why the loops
-never call it). The SDK queues each client's messages (``message_backlog_size``, ``_CLIENT_BACKLOG``): a
-client too slow to read them loses the oldest ones inside the SDK (it logs "outbox ... full"; the SDK has no
-counter of those, so teleopd cannot count them), and a client whose control queue fills is disconnected.
+(refused and counted when full) and returns at once for a topic that no client subscribed to.
+``service.foxglove.max_rate_hz`` caps the messages a topic sends a second (decided in the offer, before
+anything is queued). A drain thread, every ``_DRAIN_PERIOD_S``, encodes what is queued and hands it to the
+SDK (``Channel.log``; about 8 us of CPU a message for both, measured by bench/foxglove_live.py; a call into
+the SDK can take milliseconds when its threads contend for the GIL or its locks, which is why the loops
+never make one), releasing the GIL every ``_YIELD_EVERY`` messages. The SDK queues each client's messages
+(``message_backlog_size``, ``_CLIENT_BACKLOG``): a client too slow to read them loses the oldest ones
+inside the SDK (it logs "outbox ... full" once in a while; the SDK has no counter of those, so teleopd
+cannot count them), and a client whose control queue fills is disconnected.
 ``dropped`` counts what teleopd itself refused or could not encode.
 
 The SDK's Rust log records go through Python's ``logging`` (taking the GIL on the SDK's threads): the SDK's
@@ -174,6 +177,10 @@ class FoxgloveLive:
         self._lock = threading.Lock()  # the counters and the channel table
         self._sent = 0
         self._dropped = 0
+        """Messages the drain thread could not encode (under the lock)."""
+        self._refused = 0
+        """Offers refused with the queue full (written by the offering thread alone: no lock, so an offer
+        never waits for the drain thread)."""
         self._error: str | None = None
         self._serving = False
         self._closed = False
@@ -253,8 +260,7 @@ class FoxgloveLive:
                 self._next_s[topic] = t_s + self._min_interval_s
             return True
         if self._accepting:
-            with self._lock:
-                self._dropped += 1
+            self._refused += 1  # no lock: the loop's thread is the only one that offers
         return False
 
     def close(self, timeout_s: float = 2.0) -> None:
@@ -286,7 +292,7 @@ class FoxgloveLive:
                 clients=clients if self._serving else 0,
                 subscriptions=subscriptions if self._serving else 0,
                 sent=self._sent,
-                dropped=self._dropped,
+                dropped=self._dropped + self._refused,
                 error=self._error,
             )
 

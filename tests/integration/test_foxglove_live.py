@@ -227,3 +227,43 @@ def test_clients_coming_and_going_leave_the_daemon_flying(tmp_path: Path) -> Non
     assert (status["clients"], status["subscriptions"], status["error"]) == (0, 0, None)
     assert status["sent"] >= rounds["done"]
     assert result["r"].summary["setpoints_sent"] > 0
+
+
+def test_a_message_that_cannot_be_encoded_is_dropped_and_counted_and_the_next_one_sent() -> None:
+    from teleopd.record.live import FoxgloveLive
+
+    live = FoxgloveLive("127.0.0.1", 0, drain_period_s=3600.0)  # drained by the test
+    live.start()
+    frames: list[bytes] = []
+
+    async def client() -> None:
+        ws = await connect(live.port)
+        try:
+            channels = await advertised(ws)
+            subscribe = {"id": 5, "channelId": channels["/phase"]["id"]}
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [subscribe]}))
+            for _ in range(100):  # the SDK reports the subscription on its own thread
+                if live.statistics().subscriptions == 1:
+                    break
+                await asyncio.sleep(0.02)
+            # given a subscribed client, when the loop offers a message with a value JSON cannot hold, then
+            # a good one, and the drain thread runs
+            assert live.offer_nowait("/phase", 1.0, {"phase": object()})
+            assert live.offer_nowait("/phase", 2.0, {"phase": "nominal"})
+            assert live.drain() == 1
+            frame = await asyncio.wait_for(ws.recv(), 5.0)
+            assert isinstance(frame, bytes)
+            frames.append(frame)
+        finally:
+            await leave(ws, abrupt=False)
+
+    try:
+        asyncio.run(client())
+        stats = live.statistics()
+    finally:
+        live.close()
+    # then the bad one is dropped and counted, the good one reaches the client with its log time
+    assert (stats.sent, stats.dropped) == (1, 1)
+    opcode, sid, log_time_ns = HEADER.unpack_from(frames[0])
+    assert (opcode, sid, log_time_ns) == (MESSAGE_DATA, 5, 2_000_000_000)
+    assert json.loads(frames[0][HEADER.size :]) == {"t": 2.0, "phase": "nominal"}
