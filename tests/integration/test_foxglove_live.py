@@ -43,6 +43,13 @@ def free_port() -> int:
 
 
 def start_daemon(tmp_path: Path, port: int, duration_s: float) -> tuple[threading.Thread, dict[str, Any]]:
+    return start_daemon_with(tmp_path, port, duration_s, [])
+
+
+def start_daemon_with(
+    tmp_path: Path, port: int, duration_s: float, more: list[str]
+) -> tuple[threading.Thread, dict[str, Any]]:
+    """``teleopd run`` (run_daemon) in a thread with the live view on ``port`` and ``more`` overrides."""
     from teleopd.runner import run_daemon
 
     result: dict[str, Any] = {}
@@ -54,6 +61,7 @@ def start_daemon(tmp_path: Path, port: int, duration_s: float) -> tuple[threadin
                     "service.foxglove.enabled=true",
                     f"service.foxglove.port={port}",
                     f"service.control_socket={tmp_path / 'control.sock'}",
+                    *more,
                 ],
                 out=tmp_path / "run.mcap",
                 duration_s=duration_s,
@@ -267,3 +275,69 @@ def test_a_message_that_cannot_be_encoded_is_dropped_and_counted_and_the_next_on
     opcode, sid, log_time_ns = HEADER.unpack_from(frames[0])
     assert (opcode, sid, log_time_ns) == (MESSAGE_DATA, 5, 2_000_000_000)
     assert json.loads(frames[0][HEADER.size :]) == {"t": 2.0, "phase": "nominal"}
+
+
+def test_a_client_that_stops_reading_loses_messages_in_the_sdk_while_teleopd_hands_over_every_one() -> None:
+    from teleopd.record.live import FoxgloveLive
+
+    live = FoxgloveLive("127.0.0.1", 0, drain_period_s=3600.0)  # drained by the test
+    live.start()
+    offered, big = 3000, "a" * 20_000  # 60 MB: beyond the socket buffers and the SDK's 1024-message backlog
+    seen: dict[str, int] = {}
+
+    async def scenario() -> None:
+        # given a client with a 4 KiB receive buffer that subscribes to /phase and never reads again,
+        raw = socket.socket()
+        raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        raw.connect(("127.0.0.1", live.port))
+        stalled = await websockets.connect(
+            f"ws://127.0.0.1:{live.port}", sock=raw, subprotocols=[SUBPROTOCOL], max_queue=1, open_timeout=2.0
+        )
+        reader = await connect(live.port)  # and one that reads
+        received = [0]
+        try:
+            for ws in (stalled, reader):
+                channels = await advertised(ws)
+                phase = {"id": 1, "channelId": channels["/phase"]["id"]}
+                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [phase]}))
+            for _ in range(100):
+                if live.statistics().subscriptions == 2:
+                    break
+                await asyncio.sleep(0.02)
+
+            async def read() -> None:
+                with contextlib.suppress(websockets.ConnectionClosed):
+                    async for frame in reader:
+                        received[0] += isinstance(frame, bytes)
+
+            reading = asyncio.create_task(read())
+
+            def push() -> None:  # the loop's offers and the drain thread's work, in a worker thread
+                for i in range(offered):
+                    live.offer_nowait("/phase", i * 1e-3, {"phase": big})
+                    if i % 100 == 99:
+                        live.drain()
+                live.drain()
+
+            # when 3000 large messages are offered and drained
+            await asyncio.wait_for(asyncio.to_thread(push), 60.0)
+            for _ in range(100):  # the reader catches up with what its backlog kept
+                if received[0] > 0 and live.statistics().sent == offered:
+                    break
+                await asyncio.sleep(0.05)
+            seen.update(received=received[0], clients=live.statistics().clients)
+            reading.cancel()
+        finally:
+            await leave(reader, abrupt=True)
+            await leave(stalled, abrupt=True)
+
+    try:
+        asyncio.run(scenario())
+        stats = live.statistics()
+    finally:
+        live.close()
+    # then teleopd handed every message to the SDK without refusing one (Channel.log never waited for the
+    # stalled client), the reading client was served, and the stalled one was not disconnected
+    assert (stats.sent, stats.dropped) == (offered, 0)
+    assert seen["received"] > 0
+    assert seen["clients"] == 2
