@@ -512,6 +512,15 @@ SCHEMA = Section(
                         "gc": choice(("default", "freeze")),
                     }
                 ),
+                # Issue 17: the live view over the Foxglove WebSocket protocol (teleopd.record.live).
+                "foxglove": Section(
+                    {
+                        "enabled": boolean(),
+                        "host": text(),
+                        "port": integer(positive=True, max=65535, unit="TCP port"),
+                        "max_rate_hz": number(min=1.0, max=10_000.0, unit="Hz"),
+                    }
+                ),
             }
         ),
         # The simulated world's parameters: validated by drivers.sim (through teleopd.wiring).
