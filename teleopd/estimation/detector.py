@@ -23,18 +23,18 @@ component of f_dot^ along -f^: a force that grows (an operator pulling harder) o
 norm does not fire it, a force that vanishes (the plug's release) does. ``||f^|| = 0``: no decrease (0).
 
 Tuning (for dt = 1/250 s; the unit tests check each claim at q = 10, the default until the simulated
-mission's tuning below): R = (0.2 N)^2, the per-axis noise of the hover force estimate, and
-q = 10 N^2/s^3. In steady state this is an alpha-beta filter with gains (0.086, 0.96 1/s); under 0.2 N white force noise its rate estimate has a per-axis standard deviation
-of about 0.47 N/s, and over 60 s the largest ||f_dot^|| measured was 2.0-2.2 N/s (three seeds), under a
-third of the 7.5 N/s threshold; under a 2 N/s ramp plus that noise it stays below 3.9 N/s. A 10 N step
-drop is above the threshold 4 ms (one sample) after the release; the same drop seen through the
-detection observer (a first-order low-pass, 0.2 s) is detected 36-44 ms after the release (ten
-seeds), and a 5 N drop 64-76 ms after it. Raising q shortens these delays and raises the noise
-floor (q = 20: 32-40 ms, noise maximum 2.9 N/s); q = 10 keeps a 3x margin on the noise with a 56 ms
-margin on the 100 ms closed-loop detection budget. A physical reading of q: over 1 s the force
-rate may wander by sqrt(q * 1 s) ~ 3 N/s, the scale of an operator's pull. The default is q = 20, tuned on the
-whole simulated mission, where the force noise is the mocap velocity's through the observer rather
-than white (config/default.yaml, bench/detection.py).
+mission's tuning below): R = (0.2 N)^2, the per-axis noise of the hover force estimate, and q = 10
+N^2/s^3. In steady state this is an alpha-beta filter with gains (0.086, 0.96 1/s); under 0.2 N white
+force noise its rate estimate has a per-axis standard deviation of about 0.47 N/s, and over 60 s the
+largest ||f_dot^|| measured was 2.0-2.2 N/s (three seeds), under a third of the 7.5 N/s threshold; under
+a 2 N/s ramp plus that noise it stays below 3.9 N/s. A 10 N step drop is above the threshold 4 ms (one
+sample) after the release; the same drop seen through the detection observer (a first-order low-pass,
+0.2 s) is detected 36-44 ms after the release (ten seeds), and a 5 N drop 64-76 ms after it. Raising q
+shortens these delays and raises the noise floor (q = 20: 32-40 ms, noise maximum 2.9 N/s); q = 10 keeps
+a 3x margin on the noise with a 56 ms margin on the 100 ms closed-loop detection budget. A physical
+reading of q: over 1 s the force rate may wander by sqrt(q * 1 s) ~ 3 N/s, the scale of an operator's
+pull. The default is q = 20, tuned on the whole simulated mission, where the force noise is the mocap
+velocity's through the observer rather than white (config/default.yaml, bench/detection.py).
 """
 
 from __future__ import annotations
