@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _host import speed_line
+from _host import figure, speed_line
 
 CASES: dict[str, tuple[bool, str, list[str]]] = {
     "off": (False, "none", []),
@@ -326,6 +326,23 @@ def summarize(results: dict[str, list[dict[str, Any]]]) -> None:
         dropped = [r["dropped"] for r in runs if r["dropped"] is not None]
         live = f"; sent {_median(sent):.0f} dropped {_median(dropped):.0f}" if sent else ""
         print(f"  {case:<6} " + " | ".join(parts) + live)
+        rate = round(_median([r["tasks"]["haptic"]["rate_hz"] for r in runs]), 1)
+        figure(f"live view {case}: haptic rate (median of {len(runs)})", rate, "Hz")
+        if reference and case != "off":
+            p99 = _median([r["tasks"]["haptic"]["lateness_p99_s"] for r in runs])
+            p99_off = _median([r["tasks"]["haptic"]["lateness_p99_s"] for r in reference])
+            if p99_off > 0:
+                ratio = round(p99 / p99_off, 2)
+                goal = "<= x1.1" if case in ("idle", "churn") else ""
+                figure(
+                    f"live view {case}: haptic lateness p99 / off's",
+                    ratio,
+                    "x",
+                    goal,
+                    ratio <= 1.1 if goal else None,
+                )
+        if dropped:
+            figure(f"live view {case}: messages dropped by teleopd", int(_median(dropped)), "")
 
 
 def main() -> None:
@@ -358,6 +375,9 @@ def main() -> None:
             f"per message (best of 5 x 2000, /force/estimate): offer_nowait {costs['idle']:.2f} us with no "
             f"subscriber, {costs['subscribed']:.2f} us subscribed (the loop's cost); the drain thread's "
             f"encode + Channel.log {costs['drain']:.1f} us CPU (off the loop)"
+        )
+        figure(
+            "live view: offer per message, subscribed (the loop's cost)", round(costs["subscribed"], 2), "us"
         )
     print(f"each case: teleopd run on the real clock (embedded sim world) for {args.duration:.0f} s")
     results: dict[str, list[dict[str, Any]]] = {c: [] for c in cases}
