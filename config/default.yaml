@@ -1,7 +1,7 @@
 # teleopd default configuration.
 #
-# Every gain and limit of the method (see ../shared/method.md in the project workspace, and the
-# README's "Method" section). Paper values come from Byun, Eom, Kim, "Haptic-Based Bilateral
+# Every gain and limit of the method (see docs/method.md for where the paper is ambiguous and what
+# teleopd does there). Paper values come from Byun, Eom, Kim, "Haptic-Based Bilateral
 # Teleoperation of Aerial Manipulator for Extracting Wedged Object with Compensation of Human
 # Reaction Time", Tables I (haptic device) and II (UAM). SI units everywhere; each key names its unit.
 # Gains given as a list are diagonal matrices; a full matrix (list of lists) is accepted too and
@@ -74,7 +74,7 @@ detector:                          # eq. (16): Kalman filter over the detection 
 recovery:
   duration_s: 5.0                  # T_e, length of the recovery flight (Table II)
   max_entry_speed_m_s: 1.0         # the velocity v_e the recovery trajectory starts from is scaled down to this norm [m/s] (not the paper's): the operator flies at most v_max 0.4 m/s and v_e at the simulated plug pull: 0.21 m/s (seed 0); a momentary estimate beyond it (a bad pose) must not fling the reference
-  force_compensation: keep         # what the control observer compensates from t_e on: keep (the paper: its estimate decays with nu_c, still compensating the vanished contact force) | zero (re-initialised to zero external force at t_e) | rebase (re-initialised at t_e to its free-flight bias, averaged before the grasp: a mass error stays compensated). Measured: README / bench/table3.py
+  force_compensation: keep         # what the control observer compensates from t_e on: keep (the paper: its estimate decays with nu_c, still compensating the vanished contact force) | zero (re-initialised to zero external force at t_e) | rebase (re-initialised at t_e to its free-flight bias, averaged before the grasp: a mass error stays compensated). Measured: docs/benchmarks.md (bench/table3.py); which to fly: docs/method.md
   rebase_average_s: 2.0            # time constant of the free-flight bias average for rebase [s]: the slow f^_c of hover and approach, averaged over ~2 s so its noise is ~0.1 of f^_c's
   rebase_grip_open_fraction: 0.5   # the bias is averaged only while the haptic gripper lever is below this fraction of its open-to-closed travel (no grasp: nothing held, nothing pulled on)
 

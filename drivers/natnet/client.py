@@ -21,7 +21,7 @@ rotation is a corrupt packet: counted (``bad_pose``) and not delivered.
 
 Velocity is not estimated here: teleopd's constant-velocity Kalman filter
 (``teleopd/estimation/mocap_filter.py``) applies each position at its capture time, so the mocap
-latency does not bias the velocity (README, "Method decisions").
+latency does not bias the velocity (docs/method.md).
 
 Health (:meth:`NatNetMocap.health`, cheap, called at the control rate):
 

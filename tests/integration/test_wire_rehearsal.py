@@ -112,8 +112,8 @@ def rehearse(tmp_path: Path) -> None:
     health = [m["devices"] for m in recording.messages["/diagnostics/devices"]]
     for name in ("autopilot", "mocap"):  # (a loaded machine may degrade a second here and there)
         assert sum(h[name]["state"] == "ok" for h in health) > len(health) / 2, name
-    # (the Dynamixel buses are often `degraded` here: reads late under load, README "Rehearsing on the
-    # wire"; they must never be lost)
+    # (the Dynamixel buses are often `degraded` here: reads late under load, docs/hardware.md
+    # "Rehearsing on the wire"; they must never be lost)
     for name in ("haptic_bus", "arm_bus"):
         states = [h[name]["state"] for h in health]
         assert "ok" in states and "lost" not in states, name
