@@ -596,15 +596,6 @@ class HapticOutputs:
     true displacement but must not command the UAM yet."""
 
 
-def body_to_haptic(f_body: FloatArray, axis_map: tuple[int, int, int], axis_sign: FloatArray) -> FloatArray:
-    """Map a body-frame vector onto the haptic base axes: the inverse of the teleop axis map."""
-    out = [0.0, 0.0, 0.0]
-    f0, f1, f2 = float_list(f_body)
-    s0, s1, s2 = float_list(axis_sign)
-    out[axis_map[0]], out[axis_map[1]], out[axis_map[2]] = s0 * f0, s1 * f1, s2 * f2
-    return np.array(out)
-
-
 class HapticCore:
     """One haptic tick at a time: observer (13), admittance (12)(14) or recovery (18), gripper (15).
 
@@ -721,7 +712,8 @@ class HapticCore:
         self._grip_goal = float(gripper_rad)
 
     def _body_to_haptic(self, f_body: list[float]) -> list[float]:
-        """:func:`body_to_haptic` with this core's axis map and signs (the signs converted once)."""
+        """Map a body-frame vector onto the haptic base axes (the inverse of the teleop axis map), with this
+        core's axis map and signs (the signs converted once)."""
         out = [0.0, 0.0, 0.0]
         f0, f1, f2 = f_body
         s0, s1, s2 = self._axis_sign

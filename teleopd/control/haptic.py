@@ -109,17 +109,7 @@ def _hold(state_theta_d_rad: FloatArray, theta_rad: FloatArray) -> tuple[FloatAr
     return np.array(held, dtype=np.float64), np.zeros(_N_JOINTS)
 
 
-# ------------------------------------------------------------------------------------- recentering (14)
-
-
-def recentering_torque(theta_rad: FloatArray, theta0_rad: FloatArray, k_fb: FloatArray) -> FloatArray:
-    """Eq. (14): ``tau_fb = -K_fb (theta - theta0)``, N m (4,).
-
-    Inputs: measured joint angles ``theta_rad`` (4,), the initial pose ``theta0_rad`` (4,), the stiffness
-    ``k_fb`` (4, 4) N m/rad. NaN in, NaN out (the admittance law holds on it). Hot-loop safe.
-    """
-    tau: FloatArray = -k_fb.dot(theta_rad - theta0_rad)
-    return tau
+# --------------------------------------------------------------------------------- tooltip displacement
 
 
 def tip_displacement(tip_position_m: FloatArray, tip0_position_m: FloatArray) -> FloatArray:

@@ -35,12 +35,10 @@ __all__ = [
     "attitude_rate_command_floats",
     "body_to_world_velocity",
     "body_to_world_velocity_floats",
-    "euler_kinematics_matrix",
     "extract_thrust_attitude",
     "extract_thrust_attitude_floats",
     "position_control",
     "position_control_floats",
-    "psi_matrix",
     "teleop_velocity_body",
     "teleop_velocity_body_floats",
     "wrap_angle_rad",
@@ -407,15 +405,6 @@ def position_control_floats(
 # --------------------------------------------------------------------------------------------------
 
 
-def psi_matrix(yaw_rad: float) -> FloatArray:
-    """``Psi(yaw) = [[c, s, 0], [s, -c, 0], [0, 0, 1]]`` of method.md item 5 (a reflection: Psi^-1 = Psi).
-
-    Input: yaw, rad. Output: (3,3). Safe in the hot loop.
-    """
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, 1.0]])
-
-
 @dataclass(frozen=True)
 class ThrustParams:
     """Limits of the extraction (9).
@@ -625,17 +614,3 @@ def attitude_rate_command_floats(
         _clamp(k10 * e0 + k11 * e1 + k12 * e2, -r1, r1),
         _clamp(k20 * e0 + k21 * e1 + k22 * e2, -r2, r2),
     )
-
-
-def euler_kinematics_matrix(euler_rad: FloatArray) -> FloatArray:
-    """``Q(phi)`` of the paper, mapping ZYX Euler rates to body rates: ``omega = Q phi_dot``,
-    ``phi_dot = Q^-1 omega``.
-
-    ``Q = [[1, 0, -sin p], [0, cos r, sin r cos p], [0, -sin r, cos r cos p]]`` (singular at
-    |pitch| = pi/2). Input: (3,) [roll, pitch, yaw], rad (yaw unused). Output: (3,3). Safe in the hot
-    loop.
-    """
-    roll, pitch = float(euler_rad[0]), float(euler_rad[1])
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    return np.array([[1.0, 0.0, -sp], [0.0, cr, sr * cp], [0.0, -sr, cr * cp]])

@@ -21,7 +21,7 @@ import numpy as np
 
 from teleopd.types import FloatArray
 
-__all__ = ["MinSnapTrajectory", "min_snap_trajectory", "snap_cost"]
+__all__ = ["MinSnapTrajectory", "min_snap_trajectory"]
 
 _N_COEFF = 8
 _N_CONSTRAINTS = 6
@@ -148,19 +148,3 @@ def min_snap_trajectory(p_e_m: FloatArray, v_e_m_s: FloatArray, duration_s: floa
     d = np.linalg.solve(_KKT, rhs)[:_N_COEFF]
     scale = t ** -np.arange(_N_COEFF, dtype=np.float64)
     return MinSnapTrajectory(coefficients=d * scale[:, None], duration_s=t)
-
-
-def snap_cost(coefficients: FloatArray, duration_s: float) -> float:
-    """``integral_0^T ||p''''(tau)||^2 dtau`` for (8, 3) ascending coefficients in tau, summed over axes.
-
-    Computed exactly (the closed-form Hessian) in the scaled coefficients. Units: m^2/s^7.
-    ValueError on a non-finite input or duration <= 0. Not for the hot loop.
-    """
-    c = np.array(coefficients, dtype=np.float64)
-    if c.shape != (_N_COEFF, 3) or not np.all(np.isfinite(c)):
-        raise ValueError(f"snap_cost: coefficients must be a finite (8, 3) array, found {coefficients!r}")
-    if not (math.isfinite(duration_s) and duration_s > 0.0):
-        raise ValueError(f"snap_cost: duration_s must be finite and > 0, found {duration_s!r}")
-    t = float(duration_s)
-    d = c * (t ** np.arange(_N_COEFF, dtype=np.float64))[:, None]
-    return float(np.einsum("ik,ij,jk->", d, _H_UNIT, d)) / t**7

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from teleopd.config import load_raw
-from teleopd.core import ControlCore, ControlInputs, HapticCore, HapticInputs, HapticOutputs, body_to_haptic
+from teleopd.core import ControlCore, ControlInputs, HapticCore, HapticInputs, HapticOutputs
 from teleopd.model.haptic_arm import HapticArmModel
 from teleopd.phase import Phase
 from teleopd.wiring import RuntimeParams, build_params
@@ -97,13 +97,6 @@ def test_return_to_nominal_rebases_theta_d_on_theta(params: RuntimeParams) -> No
     out = core.step(hin(t, reading, Phase.NOMINAL, 2), DT_H)
     # theta_d restarts from the reading, at rest: one admittance step away at most
     assert np.max(np.abs(out.theta_d_rad - reading)) < 1e-4
-
-
-def test_body_to_haptic_inverts_the_teleop_axis_map() -> None:
-    f_b = np.array([1.0, 2.0, 3.0])
-    np.testing.assert_allclose(body_to_haptic(f_b, (0, 1, 2), np.ones(3)), f_b)
-    # body x driven by haptic z, body y by haptic x, body z by haptic y (negated)
-    np.testing.assert_allclose(body_to_haptic(f_b, (2, 0, 1), np.array([1.0, 1.0, -1.0])), [2.0, -3.0, 1.0])
 
 
 def test_control_tick_hovers_at_nominal_weight_with_no_error(params: RuntimeParams) -> None:

@@ -36,7 +36,7 @@ from teleopd.control.uam import (
     teleop_velocity_body,
     wrap_angle_rad,
 )
-from teleopd.core import ControlCore, ControlInputs, HapticCore, HapticInputs, body_to_haptic
+from teleopd.core import ControlCore, ControlInputs, HapticCore, HapticInputs
 from teleopd.estimation.detector import ExtractionDetector
 from teleopd.estimation.force_observer import force_observer_init, force_observer_step
 from teleopd.estimation.torque_observer import torque_observer_init, torque_observer_step
@@ -44,6 +44,14 @@ from teleopd.phase import Phase, PhaseInputs, phase_init, phase_step
 from teleopd.safety import safe_arm_goal, safe_haptic_goal, safe_setpoint
 from teleopd.types import fast_frozen_init
 from teleopd.wiring import RuntimeParams, build_params
+
+
+def body_to_haptic(f_body: np.ndarray, axis_map: tuple[int, int, int], axis_sign: np.ndarray) -> np.ndarray:
+    """Reference: a body-frame vector on the haptic base axes, the inverse of the teleop axis map."""
+    out = np.zeros(3)
+    out[list(axis_map)] = np.asarray(axis_sign, dtype=np.float64) * np.asarray(f_body, dtype=np.float64)
+    return out
+
 
 DT_C = 1 / 250
 DT_H = 1 / 500

@@ -26,7 +26,6 @@ from teleopd.control.haptic import (
     gripper_anti_windup,
     gripper_step,
     haptic_recovery_step,
-    recentering_torque,
     tip_displacement,
 )
 from teleopd.errors import ConfigError
@@ -74,13 +73,6 @@ def _run_admittance_tracking(
 
 
 # --------------------------------------------------------------------------------- recentering (14)
-
-
-def test_recentering_torque_pulls_back_along_minus_k_times_displacement() -> None:
-    k = _spd(1, 2.0)
-    theta = THETA0 + np.array([0.1, -0.05, 0.0, 0.2])
-    np.testing.assert_allclose(recentering_torque(theta, THETA0, k), -k @ np.array([0.1, -0.05, 0.0, 0.2]))
-    np.testing.assert_array_equal(recentering_torque(THETA0, THETA0, k), ZERO4)
 
 
 def test_tip_displacement_is_current_minus_initial_tip_position() -> None:

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from numpy.polynomial import polynomial as npoly
 from scipy.linalg import null_space
 
-from teleopd.trajectory.minsnap import MinSnapTrajectory, min_snap_trajectory, snap_cost
+from teleopd.trajectory.minsnap import MinSnapTrajectory, min_snap_trajectory
 
 position = st.floats(min_value=-20.0, max_value=20.0)
 velocity = st.floats(min_value=-3.0, max_value=3.0)
@@ -31,6 +31,19 @@ def constraint_matrix_scaled() -> np.ndarray:
     for order, s in [(0, 0.0), (1, 0.0), (0, 1.0), (1, 1.0), (2, 1.0), (3, 1.0)]:
         rows.append([npoly.polyval(s, npoly.polyder(np.eye(8)[i], order)) for i in range(8)])
     return np.array(rows)
+
+
+def snap_cost(coefficients: np.ndarray, duration_s: float) -> float:
+    """``integral_0^T ||p''''(tau)||^2 dtau``, summed over axes, for (8, 3) ascending coefficients in tau.
+
+    Gauss-Legendre quadrature (8 nodes, exact for the degree-6 integrand) in the scaled coefficients
+    ``d_i = c_i T^i`` on s in [0, 1], where ``p''''(tau) = T^-4 d''''(s)``; units m^2/s^7.
+    """
+    d = coefficients * (duration_s ** np.arange(8, dtype=np.float64))[:, None]
+    nodes, weights = np.polynomial.legendre.leggauss(8)
+    s = 0.5 * (nodes + 1.0)
+    snap = np.array([npoly.polyval(s, npoly.polyder(d[:, k], 4)) for k in range(3)])
+    return 0.5 * float(np.sum(weights * np.sum(snap**2, axis=0))) / duration_s**7
 
 
 @settings(max_examples=100, deadline=None)
@@ -81,17 +94,6 @@ def test_no_feasible_perturbation_lowers_the_snap_cost(
     assert quadratic > 0.0
     assert moved > base
     assert moved - base == pytest.approx(quadratic, rel=1e-6, abs=1e-12 * max(1.0, base))
-
-
-@settings(max_examples=30, deadline=None)
-@given(st.lists(st.floats(min_value=-2.0, max_value=2.0), min_size=24, max_size=24), duration)
-def test_snap_cost_is_the_integral_of_squared_snap(flat: list[float], t_e: float) -> None:
-    c = np.array(flat).reshape(8, 3)
-    nodes, weights = np.polynomial.legendre.leggauss(8)  # exact for the degree-6 integrand
-    tau = 0.5 * t_e * (nodes + 1.0)
-    snap = np.array([npoly.polyval(tau, npoly.polyder(c[:, k], 4)) for k in range(3)])
-    integral = 0.5 * t_e * float(np.sum(weights * np.sum(snap**2, axis=0)))
-    assert snap_cost(c, t_e) == pytest.approx(integral, rel=1e-9, abs=1e-12)
 
 
 def test_zero_velocity_at_detection_gives_the_hold_trajectory() -> None:

@@ -20,10 +20,8 @@ from teleopd.control.uam import (
     arm_joint_targets,
     attitude_rate_command,
     body_to_world_velocity,
-    euler_kinematics_matrix,
     extract_thrust_attitude,
     position_control,
-    psi_matrix,
     teleop_velocity_body,
     wrap_angle_rad,
 )
@@ -263,12 +261,6 @@ def test_position_params_reject_a_gain_that_is_not_positive_definite() -> None:
 # ------------------------------------------------------------------------------------------ Eq. (9)
 
 
-@given(finite)
-def test_psi_is_its_own_inverse(yaw: float) -> None:
-    psi = psi_matrix(yaw)
-    np.testing.assert_allclose(psi @ psi, np.eye(3), atol=1e-12)
-
-
 euler_in_envelope = st.tuples(
     st.floats(min_value=-0.99 * TILT_MAX_RAD, max_value=0.99 * TILT_MAX_RAD),
     st.floats(min_value=-0.99 * TILT_MAX_RAD, max_value=0.99 * TILT_MAX_RAD),
@@ -414,31 +406,3 @@ def test_wrap_angle_of_pi_is_minus_pi() -> None:
     assert wrap_angle_rad(math.pi) == -math.pi
     assert wrap_angle_rad(-math.pi) == -math.pi
     assert wrap_angle_rad(3.0 * math.pi / 2) == pytest.approx(-math.pi / 2)
-
-
-@settings(max_examples=100)
-@given(
-    st.tuples(
-        st.floats(min_value=-1.2, max_value=1.2),
-        st.floats(min_value=-1.2, max_value=1.2),
-        st.floats(min_value=-math.pi, max_value=math.pi),
-    ),
-    st.tuples(
-        st.floats(min_value=-2.0, max_value=2.0),
-        st.floats(min_value=-2.0, max_value=2.0),
-        st.floats(min_value=-2.0, max_value=2.0),
-    ),
-)
-def test_euler_kinematics_maps_euler_rates_to_body_rates(
-    euler: tuple[float, float, float], euler_rate: tuple[float, float, float]
-) -> None:
-    # given phi(t) = phi + t phi_dot, the body rate is vee(R^T dR/dt) (central difference)
-    phi, phi_dot = np.array(euler), np.array(euler_rate)
-    h = 1e-6
-    r_dot = (rotation_zyx(phi + h * phi_dot) - rotation_zyx(phi - h * phi_dot)) / (2.0 * h)
-    skew = rotation_zyx(phi).T @ r_dot
-    omega_body = np.array([skew[2, 1], skew[0, 2], skew[1, 0]])
-    # then omega = Q(phi) phi_dot, i.e. phi_dot = Q^-1 omega
-    q = euler_kinematics_matrix(phi)
-    np.testing.assert_allclose(q @ phi_dot, omega_body, atol=1e-7)
-    np.testing.assert_allclose(np.linalg.solve(q, omega_body), phi_dot, atol=1e-6)
