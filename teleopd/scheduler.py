@@ -48,9 +48,10 @@ PHASE_GAIN = 0.5
 order loop that settles in a few events once the bound stops limiting it."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TaskStatistics:
-    """Timing of one task over its recent window."""
+    """Timing of one task over its recent window (built by keyword: eleven numbers in a row are easy to
+    misorder)."""
 
     name: str
     rate_hz: float
@@ -253,17 +254,17 @@ class Scheduler:
             if n == 0:
                 out.append(
                     TaskStatistics(
-                        task.name,
-                        0.0,
-                        task.rate_hz,
-                        0.0,
-                        0.0,
-                        0.0,
-                        task.overruns,
-                        0,
-                        task.phase_error_s,
-                        task.ref_waits,
-                        task.ref_wait_timeouts,
+                        name=task.name,
+                        rate_hz=0.0,
+                        target_hz=task.rate_hz,
+                        lateness_p50_s=0.0,
+                        lateness_p99_s=0.0,
+                        lateness_max_s=0.0,
+                        overruns=task.overruns,
+                        ticks=0,
+                        phase_error_s=task.phase_error_s,
+                        ref_waits=task.ref_waits,
+                        ref_wait_timeouts=task.ref_wait_timeouts,
                     )
                 )
                 continue
