@@ -19,6 +19,11 @@ sim:
     start_yaw_rad: 0.0            # start heading (0: body x = world x, toward the socket)
     ground_height_m: 0.0          # flat ground: a falling vehicle stops here
     attitude_noise_rad: 0.001     # white noise (std) on the Euler angles the autopilot reports
+  motors:                         # the UAM's motors as PX4 drives them: normalised thrust -> newtons (drivers/sim/motors.py)
+    count: 4                      # motors sharing the collective thrust (a quadrotor)
+    thrust_full_command_n: 24.525 # static thrust of one motor at full command; 4 x 24.525 N hovers 2.5 kg at command 0.5
+    curve_quadratic_fraction: 1.0 # thrust curve T = T_full (a m^2 + (1 - a) m) of the motor command m; 1: thrust ~ command^2
+    thr_mdl_fac: 0.0              # PX4 THR_MDL_FAC: the mixer solves f m^2 + (1 - f) m = u for m (PX4 default 0: m = u)
   uam_arm:                        # 3 servos: arm joint 1, arm joint 2, gripper (closing = increasing angle)
     time_constant_s: 0.05         # first-order lag of each joint behind its goal (Dynamixel position loop)
     velocity_limit_rad_s: 4.0     # joint speed limit (XM430 no-load ~4.8 rad/s, XM540 ~3.1 rad/s)

@@ -43,9 +43,10 @@ The link (one UDP socket, an asyncio datagram endpoint on the running loop):
   attitude setpoint when bit 128 is clear; ignored when neither attitude nor roll and pitch rates are
   used; addressed to this system and component, or 0) [FS5]. Each accepted one is PX4's proof of life
   (counted in :attr:`Px4Emulator.setpoints_received`). Only armed in OFFBOARD are they flown: body
-  rates FRD -> FLU and thrust [0, 1] -> newtons through the inverse of teleopd's thrust model
-  (``teleopd.control.thrust_model.thrust_from_normalized`` with ``hover_thrust_normalized`` and
-  ``hover_thrust_n``), applied to the vehicle on arrival. A setpoint with a non-finite rate, thrust or
+  rates FRD -> FLU and thrust [0, 1] -> newtons through the vehicle's motors
+  (``drivers.sim.motors.MotorModel``: PX4's mixer, the motors' thrust curve and saturation, with the
+  world's ``sim.motors`` parameters, or their defaults without a world), applied to the vehicle on
+  arrival. A setpoint with a non-finite rate, thrust or
   quaternion is dropped and counted (teleopd never sends one). SET_POSITION_TARGET_LOCAL_NED /
   _GLOBAL_INT count as proof of life but are not flown (OFFBOARD then holds position).
 * COMMAND_LONG / COMMAND_INT (one COMMAND_ACK to the sender each, retransmissions answered again):
@@ -131,7 +132,8 @@ from drivers.emulators.px4_protocol import (
 )
 from drivers.emulators.px4_vehicle import GRAVITY_M_S2, FlightController, Plant, PointMassPlant, WorldPlant
 from drivers.sim.faults import active
-from teleopd.control.thrust_model import ThrustModelParams, normalized_thrust, thrust_from_normalized
+from drivers.sim.motors import MotorModel
+from drivers.sim.params import MotorParams
 from teleopd.errors import ConfigError, DriverInitError
 from teleopd.ports import Clock
 
@@ -141,7 +143,7 @@ if TYPE_CHECKING:
 _log = structlog.get_logger("teleopd.emulate.px4")
 
 DEFAULT_HOVER_THRUST_NORMALIZED = 0.5
-"""config/default.yaml ``uam.thrust_model.hover_thrust_normalized`` (PX4 MPC_THR_HOVER default)."""
+"""PX4's MPC_THR_HOVER default (the hover thrust PX4 is configured with)."""
 DEFAULT_HOVER_THRUST_N = 2.5 * GRAVITY_M_S2
 """config/default.yaml ``uam.nominal_mass_kg`` x ``uam.gravity_m_s2`` [N]."""
 
@@ -386,8 +388,9 @@ class Px4Emulator:
     MAV_CMD_NAV_TAKEOFF (22, COMMAND_LONG or COMMAND_INT; ``px4_commander``) flies before Hold.
     The world's person starts (``note_controller_up``) at the first control step flown in OFFBOARD
     under setpoints, not at the first setpoint (setpoints stream before OFFBOARD is asked for).
-    ``hover_thrust_normalized``/``hover_thrust_n``: teleopd's thrust model (normalised thrust ->
-    newtons) and the nominal weight [N]. Stream rates [Hz] (0: off).
+    ``hover_thrust_normalized``: MPC_THR_HOVER (a parameter PX4 is configured with; the thrust flown
+    comes from the vehicle's motors, ``sim.motors`` of the world). ``hover_thrust_n``: the weight [N]
+    its flight controller holds (and the point mass's weight without a world). Stream rates [Hz] (0: off).
     ``world_frame``: ``flu`` (local FRD) or ``enu`` (local NED). ``offboard_loss_action``:
     COM_OBL_RC_ACT; ``resume_offboard_on_signal``: PX4 returns to OFFBOARD when setpoints are fresh
     again after an offboard-loss failsafe (True, PX4's behaviour; False keeps the failsafe mode until a
@@ -460,7 +463,7 @@ class Px4Emulator:
         self._listen = (listen[0], int(listen[1]))
         self._frame = WorldFrame(world_frame)
         self._firmware = firmware_version
-        self._thrust_model = ThrustModelParams(hover_thrust_normalized, hover_thrust_n)
+        self._motors = MotorModel.from_params(world.params.motors if world is not None else MotorParams())
         mass_kg = hover_thrust_n / GRAVITY_M_S2
         self._plant: Plant = (
             WorldPlant(world) if world is not None else PointMassPlant(mass_kg, start_position_m)
@@ -883,13 +886,13 @@ class Px4Emulator:
     def _attitude_target(self, now: float) -> Any:
         """ATTITUDE_TARGET (83): what the vehicle is flying now.
 
-        ``thrust`` is the collective thrust the plant makes (``thrust_n``) through the emulator's thrust
-        model (``normalized_thrust``, the inverse of the newtons SET_ATTITUDE_TARGET's thrust is flown
-        with): in OFFBOARD teleopd's setpoint thrust (clamped to [0, 1]), in POSCTL / LOITER / LAND /
-        TAKEOFF the flight controller's, 0 when disarmed. ``q``: the attitude setpoint of an
-        attitude-setpoint OFFBOARD, else the attitude flown (wire frames); body rates: the offboard
-        body-rate setpoint when flying one, else the body rates flown (FRD). ``type_mask`` 0, as PX4's
-        stream sends it (``streams/ATTITUDE_TARGET.hpp``: q from ``vehicle_attitude_setpoint.q_d``,
+        ``thrust`` is the collective thrust the plant makes (``thrust_n``) as the normalised thrust the
+        vehicle's motors make it at (``MotorModel.thrust_normalized``, the inverse of the newtons
+        SET_ATTITUDE_TARGET's thrust is flown with): in OFFBOARD teleopd's setpoint thrust (clamped to [0,
+        1]), in POSCTL / LOITER / LAND / TAKEOFF the flight controller's, 0 when disarmed. ``q``: the attitude
+        setpoint of an attitude-setpoint OFFBOARD, else the attitude flown (wire frames); body rates: the
+        offboard body-rate setpoint when flying one, else the body rates flown (FRD). ``type_mask`` 0, as
+        PX4's stream sends it (``streams/ATTITUDE_TARGET.hpp``: q from ``vehicle_attitude_setpoint.q_d``,
         rates from ``vehicle_rates_setpoint``, thrust the norm of ``thrust_body``).
 
         Where PX4 differs: its stream sends only when a new ``vehicle_attitude_setpoint`` was published,
@@ -899,7 +902,7 @@ class Px4Emulator:
         s = self._plant.sample()
         c = self._commander
         armed = c.armed and c.mode is not TERMINATION
-        thrust = normalized_thrust(s.thrust_n, self._thrust_model) if armed else 0.0
+        thrust = self._motors.thrust_normalized(s.thrust_n) if armed else 0.0
         setpoint = self._setpoint
         flying_offboard = armed and c.mode is OFFBOARD and setpoint is not None
         if flying_offboard and setpoint is not None and setpoint.quaternion_wire is not None:
@@ -1115,7 +1118,7 @@ class Px4Emulator:
         self._setpoints_received += 1
         self._setpoint = record
         if thrust_u is not None:
-            self._setpoint_thrust_n = thrust_from_normalized(thrust_u, self._thrust_model)
+            self._setpoint_thrust_n = self._motors.thrust_n(thrust_u)
         self._commander.proof_of_life(now)
         if record.kind == "body_rate" and self._commander.armed and self._commander.mode is OFFBOARD:
             self._flying_offboard = True

@@ -41,9 +41,9 @@ from drivers.emulators.px4_protocol import (
     Vec3,
     mode_named,
 )
-from drivers.emulators.px4_vehicle import GRAVITY_M_S2, FlightController, WorldPlant
+from drivers.emulators.px4_vehicle import FlightController, WorldPlant
 from drivers.sim.faults import MocapFaults, MocapFrame, of_kind, silent_servo_ids
-from teleopd.control.thrust_model import ThrustModelParams, normalized_thrust
+from drivers.sim.motors import MotorModel
 from teleopd.messages import (
     AUTOPILOT_COMMANDS,
     AttitudeReading,
@@ -223,10 +223,11 @@ class SimAutopilot(_SimDevice):
     setpoints are flown on arrival (``thrust_n``, as before). :meth:`command` answers as the
     commander does (MAV_RESULT -> CommandOutcome, the STATUSTEXTs as the reason); :meth:`status`
     gives ``landed_state`` and ``offboard_under_control`` (armed in OFFBOARD with a live stream);
-    ``latest_attitude().thrust_normalized`` is the thrust the vehicle is commanded, through the same
-    mapping the PX4 emulator uses for setpoints (MPC_THR_HOVER ``hover_thrust_normalized`` at the
-    nominal weight). The world's person starts (``note_controller_up``) at the first control step
-    flown in OFFBOARD under setpoints. Not modelled: the estimator (attitude and position are the
+    ``latest_attitude().thrust_normalized`` is the thrust the vehicle is commanded, as the normalised
+    thrust the vehicle's motors make it at (``drivers.sim.motors``, ``sim.motors``: the mapping the PX4
+    emulator flies setpoints with); ``hover_thrust_normalized`` is only PX4's MPC_THR_HOVER parameter.
+    The world's person starts (``note_controller_up``) at the first control step flown in OFFBOARD
+    under setpoints. Not modelled: the estimator (attitude and position are the
     world's), RC loss, stick override out of OFFBOARD (COM_RC_OVERRIDE), geofence, battery.
     """
 
@@ -247,7 +248,7 @@ class SimAutopilot(_SimDevice):
         super().__init__("autopilot", world, clock)
         ap = world.params.autopilot
         in_air = ap.start == "air_offboard"
-        self._thrust_model = ThrustModelParams(hover_thrust_normalized, nominal_mass_kg * GRAVITY_M_S2)
+        self._motors = MotorModel.from_params(world.params.motors)
         self._pilot = tuple(ap.pilot)
         self.params = ParamStore(
             PARAM_SPECS,
@@ -380,7 +381,7 @@ class SimAutopilot(_SimDevice):
         """The vehicle's attitude now; during a link loss the last one heard (its stamp ages)."""
         self._sync()
         euler, rates = self._world.uam_attitude()  # new arrays: no copy needed (read even when lost,
-        thrust = normalized_thrust(self._world.uam_thrust_command_n(), self._thrust_model)  # so the
+        thrust = self._motors.thrust_normalized(self._world.uam_thrust_command_n())  # so the
         reading = AttitudeReading(self._clock.now(), euler, rates, thrust)  # world's noise stays in step)
         if self._link_losses:
             if self._lost_for_s(reading.stamp_s) is not None:

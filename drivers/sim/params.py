@@ -252,6 +252,20 @@ class UamParams:
 
 
 @dataclass(frozen=True)
+class MotorParams:
+    """The UAM's motors as PX4 drives them (drivers/sim/motors.py): normalised thrust -> newtons."""
+
+    #: motors sharing the collective thrust (a quadrotor)
+    count: int = _f(4, _Int(ge=1, le=12))
+    #: static thrust of one motor at full command; 4 x 24.525 N hovers 2.5 kg at command 0.5
+    thrust_full_command_n: float = _f(24.525, _POS)
+    #: thrust curve T = T_full (a m^2 + (1 - a) m) of the motor command m; 1: thrust ~ command^2
+    curve_quadratic_fraction: float = _f(1.0, _Num(ge=0.0, le=1.0))
+    #: PX4 THR_MDL_FAC: the mixer solves f m^2 + (1 - f) m = u for m (PX4 default 0: m = u)
+    thr_mdl_fac: float = _f(0.0, _Num(ge=0.0, le=1.0))
+
+
+@dataclass(frozen=True)
 class UamArmParams:
     """The UAM's 3 servos (arm joint 1, arm joint 2, gripper) and where the gripper sits on the body."""
 
@@ -432,6 +446,7 @@ class SimParams:
     #: true gravity of the world, along -z of W
     gravity_m_s2: float = _f(9.81, _POS)
     uam: UamParams = field(default_factory=UamParams, metadata={"section": UamParams})
+    motors: MotorParams = field(default_factory=MotorParams, metadata={"section": MotorParams})
     uam_arm: UamArmParams = field(default_factory=UamArmParams, metadata={"section": UamArmParams})
     plug: PlugParams = field(default_factory=PlugParams, metadata={"section": PlugParams})
     haptic: HapticParams = field(default_factory=HapticParams, metadata={"section": HapticParams})

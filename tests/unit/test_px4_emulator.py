@@ -57,7 +57,6 @@ from drivers.emulators.px4_protocol import (
 )
 from drivers.emulators.px4_vehicle import FlightController, PointMassPlant, WorldPlant
 from teleopd.clock import MonotonicClock
-from teleopd.control.thrust_model import ThrustModelParams, normalized_thrust, thrust_from_normalized
 from teleopd.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -1625,12 +1624,6 @@ def test_int32_param_values_survive_the_bytewise_float_field(value: int) -> None
     # pymavlink decodes the field into a double), when it goes into the float field and back, then it
     # is unchanged.
     assert param_from_wire(param_to_wire(value, 6), 6) == value
-
-
-@given(st.floats(0.0, 1.0))
-def test_thrust_newtons_are_the_inverse_of_teleopds_thrust_model(u: float) -> None:
-    params = ThrustModelParams(0.5, 2.5 * 9.81)
-    assert normalized_thrust(thrust_from_normalized(u, params), params) == pytest.approx(u, abs=1e-12)
 
 
 def test_mode_names_accept_pymavlink_and_auto_dot_spellings() -> None:
