@@ -26,15 +26,9 @@ from drivers.emulators.natnet_scene import Scene
 from drivers.natnet import build
 from drivers.natnet.client import NatNetMocap
 from drivers.natnet.factory import parse_settings
-from drivers.natnet.parse import (
-    NAT_CONNECT,
-    NAT_FRAMEOFDATA,
-    NAT_SERVERINFO,
-    ServerInfo,
-    parse_frame,
-    parse_frame_bodies,
-    parse_packet,
-)
+from drivers.natnet.frame_parse import parse_frame, parse_frame_bodies
+from drivers.natnet.parse import parse_packet
+from drivers.natnet.records import NAT_CONNECT, NAT_FRAMEOFDATA, NAT_SERVERINFO, ServerInfo
 from teleopd.clock import MonotonicClock
 
 REPEATS = 7

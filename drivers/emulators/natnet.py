@@ -50,7 +50,8 @@ from drivers.emulators.natnet_scene import (
     garbage_datagram,
 )
 from drivers.natnet import build
-from drivers.natnet.parse import (
+from drivers.natnet.parse import parse_connect, parse_echo_request, parse_packet, parse_text
+from drivers.natnet.records import (
     KNOWN_VERSIONS,
     NAT_CONNECT,
     NAT_DISCONNECT,
@@ -67,10 +68,6 @@ from drivers.natnet.parse import (
     NAT_UNRECOGNIZED_REQUEST,
     ParseError,
     ServerInfo,
-    parse_connect,
-    parse_echo_request,
-    parse_packet,
-    parse_text,
 )
 from drivers.sim.faults import MocapFaults, MocapFrame
 from teleopd.errors import ConfigError

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from drivers.natnet.frames import position_from_world, quaternion_from_world
-from drivers.natnet.parse import (
+from drivers.natnet.records import (
     TRACKING_VALID,
     FrameOfData,
     LabeledMarkerData,

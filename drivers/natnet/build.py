@@ -15,7 +15,7 @@ import socket
 import struct
 from collections.abc import Sequence
 
-from drivers.natnet.parse import (
+from drivers.natnet.records import (
     DATASET_MARKER_SET,
     DATASET_RIGID_BODY,
     DATASET_SKELETON,

@@ -39,9 +39,10 @@ import math
 
 import numpy as np
 
+from drivers.natnet.frame_parse import FrameBodies
 from drivers.natnet.frames import position_to_world, quaternion_to_world
 from drivers.natnet.link import NatNetLink
-from drivers.natnet.parse import TRACKING_VALID, FrameBodies
+from drivers.natnet.records import TRACKING_VALID
 from drivers.natnet.settings import NatNetSettings
 from teleopd.errors import DriverIOError
 from teleopd.messages import DeviceHealth, HealthState, MocapPose

@@ -40,7 +40,15 @@ import structlog
 
 from drivers.natnet import build
 from drivers.natnet.clock_map import ServerClockMap
+from drivers.natnet.frame_parse import FrameBodies, parse_frame_bodies
 from drivers.natnet.parse import (
+    parse_echo_response,
+    parse_model_definitions,
+    parse_packet,
+    parse_server_info,
+    parse_text,
+)
+from drivers.natnet.records import (
     DATASET_MARKER_SET,
     DATASET_RIGID_BODY,
     FRAME_MODELS_CHANGED,
@@ -57,17 +65,10 @@ from drivers.natnet.parse import (
     NAT_RESPONSE,
     NAT_SERVERINFO,
     NAT_UNRECOGNIZED_REQUEST,
-    FrameBodies,
     ModelDefinitions,
     ParseError,
     ServerInfo,
     is_known_version,
-    parse_echo_response,
-    parse_frame_bodies,
-    parse_model_definitions,
-    parse_packet,
-    parse_server_info,
-    parse_text,
     version_str,
 )
 from drivers.natnet.settings import NatNetSettings

@@ -10,9 +10,10 @@ import asyncio
 import math
 from typing import Any
 
+from drivers.natnet.frame_parse import FrameBodies
 from drivers.natnet.frames import position_to_world, quaternion_to_world
 from drivers.natnet.link import NatNetLink
-from drivers.natnet.parse import FrameBodies, version_str
+from drivers.natnet.records import version_str
 from drivers.natnet.settings import DEFAULTS, parse_settings
 from teleopd.clock import MonotonicClock
 from teleopd.ports import Clock

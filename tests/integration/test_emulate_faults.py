@@ -13,7 +13,9 @@ import time
 import numpy as np
 
 from drivers.natnet import build, frames
-from drivers.natnet.parse import NAT_CONNECT, NAT_FRAMEOFDATA, ParseError, parse_frame, parse_packet
+from drivers.natnet.frame_parse import parse_frame
+from drivers.natnet.parse import parse_packet
+from drivers.natnet.records import NAT_CONNECT, NAT_FRAMEOFDATA, ParseError
 
 FAULTS = (
     "sim.faults=[{at_s: 1.0, kind: mocap_gap, duration_s: 0.5},"

@@ -17,7 +17,8 @@ from test_px4_emulator import connect
 from drivers.emulators.natnet import FRAME_NUMBER_BASE, NatNetEmulator
 from drivers.emulators.px4 import Px4Emulator
 from drivers.natnet import frames
-from drivers.natnet.parse import NAT_FRAMEOFDATA, parse_frame
+from drivers.natnet.frame_parse import parse_frame
+from drivers.natnet.records import NAT_FRAMEOFDATA
 from drivers.sim.faults import Fault
 from drivers.sim.params import SimParams
 from drivers.sim.world import World

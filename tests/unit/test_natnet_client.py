@@ -23,7 +23,8 @@ from drivers.natnet.client import NatNetMocap
 from drivers.natnet.clock_map import RESET_JUMP_S, ServerClockMap
 from drivers.natnet.factory import create, parse_settings
 from drivers.natnet.link import BadPacketLog
-from drivers.natnet.parse import (
+from drivers.natnet.parse import parse_packet
+from drivers.natnet.records import (
     NAT_CONNECT,
     NAT_FRAMEOFDATA,
     NAT_KEEPALIVE,
@@ -31,7 +32,6 @@ from drivers.natnet.parse import (
     FrameOfData,
     RigidBodyData,
     ServerInfo,
-    parse_packet,
 )
 from drivers.natnet.settings import DEFAULTS, NatNetSettings
 from teleopd.clock import MonotonicClock

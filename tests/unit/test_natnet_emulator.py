@@ -16,7 +16,15 @@ import pytest
 from drivers.emulators.natnet import NatNetEmulator, create_emulator
 from drivers.emulators.natnet_scene import GARBAGE_KINDS, path_pose
 from drivers.natnet import build, frames
+from drivers.natnet.frame_parse import parse_frame
 from drivers.natnet.parse import (
+    parse_echo_response,
+    parse_model_definitions,
+    parse_packet,
+    parse_server_info,
+    parse_text,
+)
+from drivers.natnet.records import (
     NAT_CONNECT,
     NAT_DISCONNECT,
     NAT_ECHOREQUEST,
@@ -31,12 +39,6 @@ from drivers.natnet.parse import (
     NAT_UNRECOGNIZED_REQUEST,
     FrameOfData,
     ParseError,
-    parse_echo_response,
-    parse_frame,
-    parse_model_definitions,
-    parse_packet,
-    parse_server_info,
-    parse_text,
 )
 from drivers.sim.params import SimParams
 from drivers.sim.world import World

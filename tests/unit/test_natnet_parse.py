@@ -19,7 +19,15 @@ from scipy.spatial.transform import Rotation
 
 from drivers.emulators.natnet_scene import Scene
 from drivers.natnet import build, frames
+from drivers.natnet.frame_parse import parse_frame, parse_frame_bodies
 from drivers.natnet.parse import (
+    parse_connect,
+    parse_echo_response,
+    parse_model_definitions,
+    parse_packet,
+    parse_server_info,
+)
+from drivers.natnet.records import (
     KNOWN_VERSIONS,
     NAT_FRAMEOFDATA,
     AnalogData,
@@ -36,13 +44,6 @@ from drivers.natnet.parse import (
     ServerInfo,
     SkeletonData,
     SkeletonDescription,
-    parse_connect,
-    parse_echo_response,
-    parse_frame,
-    parse_frame_bodies,
-    parse_model_definitions,
-    parse_packet,
-    parse_server_info,
 )
 
 V31, V40, V41, V42 = (3, 1), (4, 0), (4, 1), (4, 2)
