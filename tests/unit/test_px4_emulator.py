@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
-from drivers.emulators.px4 import CAPABILITIES, Px4Emulator, create_emulator
+from drivers.emulators.px4 import Px4Emulator, create_emulator
 from drivers.emulators.px4_commander import (
     ACCEPTED,
     DENIED,
@@ -55,6 +55,7 @@ from drivers.emulators.px4_protocol import (
     quaternion_world_wire,
     vector_world_wire,
 )
+from drivers.emulators.px4_telemetry import CAPABILITIES
 from drivers.emulators.px4_vehicle import FlightController, PointMassPlant, WorldPlant
 from teleopd.clock import MonotonicClock
 from teleopd.errors import ConfigError
