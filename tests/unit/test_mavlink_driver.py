@@ -28,10 +28,11 @@ from pymavlink.dialects.v20 import common as mavlink
 from drivers.emulators import px4_commander
 from drivers.emulators.px4 import Px4Emulator
 from drivers.mavlink import px4_modes
-from drivers.mavlink.autopilot import PROBLEM_LOG_INTERVAL_S, MavlinkAutopilot, decode_param_value
+from drivers.mavlink.autopilot import PROBLEM_LOG_INTERVAL_S, MavlinkAutopilot
 from drivers.mavlink.factory import create, parse_settings
 from drivers.mavlink.link import MavlinkLink
 from drivers.mavlink.probe import firmware_version_text, probe_autopilot_async
+from drivers.mavlink.readings import decode_param_value
 from drivers.mavlink.settings import (
     DEFAULTS,
     MavlinkSettings,
@@ -1491,9 +1492,9 @@ def test_probe_reports_identity_mode_version_and_offboard_loss_timeout() -> None
 
 
 def test_probe_unanswered_questions_are_none(monkeypatch: pytest.MonkeyPatch) -> None:
-    import drivers.mavlink.autopilot as autopilot_module
+    import drivers.mavlink.requests as requests_module
 
-    monkeypatch.setattr(autopilot_module, "PARAM_READ_TIMEOUT_S", 0.1)  # 3 unanswered tries: 0.3 s
+    monkeypatch.setattr(requests_module, "PARAM_READ_TIMEOUT_S", 0.1)  # 3 unanswered tries: 0.3 s
 
     async def body() -> None:
         peer = FakePx4()
