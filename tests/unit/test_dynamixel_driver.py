@@ -27,6 +27,8 @@ import pytest
 import serial  # type: ignore[import-untyped]
 
 from drivers.dynamixel import bus as bus_module
+from drivers.dynamixel import bus_cycle as bus_cycle_module
+from drivers.dynamixel import bus_startup as bus_startup_module
 from drivers.dynamixel import factory
 from drivers.dynamixel.bus import CLOSE_TIMEOUT_S, DynamixelBus
 from drivers.dynamixel.calibrate import CalibrationError, calibrate_haptic
@@ -306,7 +308,7 @@ def test_the_driver_refuses_a_virtual_clock() -> None:
 
 def test_a_high_usb_latency_timer_warns_or_fails_as_configured(monkeypatch: pytest.MonkeyPatch) -> None:
     # given an adapter whose latency timer reads 16 ms (the FTDI default)
-    monkeypatch.setattr(bus_module, "read_latency_timer_ms", lambda port: 16)
+    monkeypatch.setattr(bus_startup_module, "read_latency_timer_ms", lambda port: 16)
 
     async def body() -> None:
         async with emulated(open_bus=False, latency_timer_check="fail") as (_emu, bus, _):
@@ -1205,9 +1207,11 @@ def _inject(bus: DynamixelBus, make_error: Callable[[], BaseException]) -> Calla
     real_write = ser.write
     ser.write = fail
     bus_module.os = FailingOs()  # type: ignore[assignment]
+    bus_cycle_module.os = FailingOs()  # type: ignore[assignment]
 
     def undo() -> None:
         bus_module.os = real_os
+        bus_cycle_module.os = real_os
         for name, value in saved.items():
             if value is None:
                 port.__dict__.pop(name, None)

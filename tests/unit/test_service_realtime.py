@@ -93,7 +93,7 @@ def test_fifo_priority_and_cpus_are_applied_to_the_calling_thread_and_read_back(
 
 @needs_fifo
 def test_a_bus_worker_started_later_from_a_normal_thread_gets_the_loop_threads_settings() -> None:
-    from drivers.dynamixel.bus import _Worker
+    from drivers.dynamixel.worker import _Worker
 
     # given the settings applied on the loop's thread
     on_thread(lambda: realtime.apply(params(policy="rr", priority=7)))
