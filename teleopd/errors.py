@@ -20,6 +20,12 @@ class ConfigError(TeleopdError):
         self.problems = list(problems)
         super().__init__("\n".join(self.problems))
 
+    def __reduce__(self) -> tuple[type[ConfigError], tuple[list[str]]]:
+        # Rebuilt from its problems, not from the joined message (Exception's default), so that one
+        # crossing a process boundary (a process pool, a sweep's worker) keeps its text: the default
+        # passed the message string as ``problems`` and the list() of it made one problem per character.
+        return (ConfigError, (self.problems,))
+
 
 class DriverError(TeleopdError):
     """A device driver failed."""

@@ -489,3 +489,15 @@ def test_absurd_driver_options_are_refused_by_their_driver_naming_the_bound(
     assert code == 1, err
     line = next((ln for ln in err.splitlines() if option.partition("=")[0] in ln), "")
     assert expected in line, err
+
+
+def test_a_config_error_keeps_its_problems_across_a_process_boundary() -> None:
+    # A sweep's or a benchmark's worker process raises it; the parent gets it pickled. Before, the
+    # joined message was passed back as ``problems`` and came out one character per line.
+    import pickle
+
+    problems = ["a.yaml: detector.threshold_n_s: found -1, expected > 0", "a.yaml: mode: unknown"]
+    back = pickle.loads(pickle.dumps(ConfigError(problems)))
+    assert isinstance(back, ConfigError)
+    assert back.problems == problems
+    assert str(back) == "\n".join(problems)
