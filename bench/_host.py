@@ -86,5 +86,5 @@ def figure(
     tail = ""
     if goal:
         tail = f"; goal {goal}: " + ("met" if met else "not met" if met is not None else "n/a")
-    print(f"FIGURE {name}: {shown} {unit}{tail}".rstrip(), flush=True)
+    print(f"FIGURE {name}: {shown}{' ' + unit if unit else ''}{tail}", flush=True)
     _append({"name": name, "value": value, "unit": unit, "goal": goal, "met": met})

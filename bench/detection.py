@@ -29,7 +29,7 @@ import numpy as np
 from _host import figure, speed_line
 
 from teleopd.config import resolve_scenario
-from teleopd.record.reader import read_run, series
+from teleopd.record.reader import Run, read_run, series
 from teleopd.report import compute_report
 from teleopd.runner import run_simulation
 
@@ -49,55 +49,48 @@ MOCAP_RATES_HZ = (120.0, 240.0, 360.0)
 """Motive's capture rates measured (120 Hz: the default sensing)."""
 
 
-def pull(rate_hz: float, seed: int, extra: list[str], out_dir: str) -> tuple[float, int, float | None, int]:
-    """(rate, seed, delay after the release [s] or None, detections before the release) of one pull."""
-    out = Path(out_dir) / f"pull_{rate_hz:g}_{seed}.mcap"
-    overrides = [*IN_THE_AIR, "mode=proposed", f"sim.mocap.rate_hz={rate_hz}", *extra]
+def fly(name: str, overrides: list[str], seed: int, duration_s: float, out_dir: str) -> Run:
+    """One proposed-mode run started in the air, read back (its file deleted)."""
+    out = Path(out_dir) / f"{name}_{seed}.mcap"
     run_simulation(
         scenario=resolve_scenario("plug_pull"),
-        overrides=overrides,
+        overrides=[*IN_THE_AIR, "mode=proposed", *overrides],
         out=out,
         seed=seed,
-        duration_s=PULL_DURATION_S,
+        duration_s=duration_s,
     )
     run = read_run(out)
+    out.unlink()
+    return run
+
+
+def detection_instants(run: Run) -> list[float]:
+    """The distinct t_e of the run's detections, in order [s]."""
+    return sorted({float(m["t_e"]) for m in run.messages.get("/phase", []) if m.get("t_e") is not None})
+
+
+def pull(rate_hz: float, seed: int, extra: list[str], out_dir: str) -> tuple[float, int, float | None, int]:
+    """(rate, seed, delay after the release [s] or None, detections before the release) of one pull."""
+    run = fly(f"pull_{rate_hz:g}", [f"sim.mocap.rate_hz={rate_hz}", *extra], seed, PULL_DURATION_S, out_dir)
     r = compute_report(run)
     delay: float | None = None
     if r.t_release_s is not None:
-        t_es = sorted({float(m["t_e"]) for m in run.messages["/phase"] if m.get("t_e") is not None})
-        later = [t for t in t_es if t >= r.t_release_s]
+        later = [t for t in detection_instants(run) if t >= r.t_release_s]
         delay = later[0] - r.t_release_s if later else None
-    out.unlink()
     return rate_hz, seed, delay, r.detections_before_release
 
 
 def hover(seed: int, extra: list[str], out_dir: str) -> tuple[int, int, float, float]:
     """(seed, detections, largest decrease rate [N/s], largest rate norm [N/s]) over 60 s of hover."""
-    out = Path(out_dir) / f"hover_{seed}.mcap"
-    overrides = [
-        *IN_THE_AIR,
-        "mode=proposed",
-        f"sim.operator.hover_duration_s={10 * HOVER_DURATION_S}",
-        *extra,
-    ]
-    run_simulation(
-        scenario=resolve_scenario("plug_pull"),
-        overrides=overrides,
-        out=out,
-        seed=seed,
-        duration_s=HOVER_DURATION_S,
-    )
-    run = read_run(out)
+    hold = f"sim.operator.hover_duration_s={10 * HOVER_DURATION_S}"
+    run = fly("hover", [hold, *extra], seed, HOVER_DURATION_S, out_dir)
     t, f = series(run, "/force/estimate", "detection_n")
     _, rate = series(run, "/force/estimate", "rate_n_s")
     after = t > HOVER_SKIP_S
-    norm_f = np.linalg.norm(f, axis=1)
-    decrease = -(f * rate).sum(axis=1) / np.maximum(norm_f, 1e-9)
-    detections = len({float(m["t_e"]) for m in run.messages.get("/phase", []) if m.get("t_e") is not None})
-    out.unlink()
+    decrease = -(f * rate).sum(axis=1) / np.maximum(np.linalg.norm(f, axis=1), 1e-9)
     return (
         seed,
-        detections,
+        len(detection_instants(run)),
         float(decrease[after].max()),
         float(np.linalg.norm(rate, axis=1)[after].max()),
     )
