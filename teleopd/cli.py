@@ -83,6 +83,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_config_args(p)
 
+    p = sub.add_parser("sweep", help="fly a spec's variants over a design of parameters; a results table")
+    p.add_argument(
+        "spec", type=Path, metavar="SPEC.yaml", help="the sweep spec (config/sweeps/ has examples)"
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, metavar="DIR", help="folder of results.csv, spec.yaml ..."
+    )
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="runs at once (default: the cores)")
+    p.add_argument("--backend", choices=["local", "ray"], default="local", help="process pool or Ray")
+    p.add_argument(
+        "--ray-address", default=None, metavar="ADDR", help="Ray cluster (default: start or join a local one)"
+    )
+    p.add_argument("--resume", action="store_true", help="keep DIR's rows and fly only what is missing")
+    p.add_argument(
+        "--keep-recordings",
+        type=int,
+        default=0,
+        metavar="K",
+        help="record every run and keep the MCAPs of the K worst per variant (default 0: no recordings)",
+    )
+    p.add_argument("--run-timeout-s", type=float, default=None, metavar="S", help="a run's wall-time limit")
+    p.add_argument("--no-progress", action="store_true", help="no progress display")
+
+    p = sub.add_parser("sweep-report", help="each variant's figures over a sweep: table, summary.md, plots")
+    p.add_argument("dir", type=Path, metavar="DIR", help="the folder of a `teleopd sweep`")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="where summary.md and PNGs go (DIR)")
+    p.add_argument("--json", action="store_true", help="the figures as JSON")
+
     p = sub.add_parser("run", help="run the daemon in the foreground on the real clock until SIGINT/SIGTERM")
     p.add_argument("--out", type=Path, default=None, metavar="RUN.mcap", help="recording path")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated world (sim devices)")
@@ -389,6 +417,88 @@ def _cmd_run(args: argparse.Namespace) -> int:
         console_script=args.console_script,
     )
     print(f"stopped; recording finished: {result.path}")
+    return EXIT_OK
+
+
+def _sweep_progress_printer() -> Any:
+    is_tty = sys.stderr.isatty()
+    last = [0.0]
+
+    def show(p: Any) -> None:
+        now = time.monotonic()
+        finished = p.done >= p.total
+        if not is_tty and not finished and now - last[0] < 30.0:
+            return
+        last[0] = now
+        eta = p.eta_s()
+        eta_text = "--:--:--" if eta is None else time.strftime("%H:%M:%S", time.gmtime(eta))
+        frac = p.done / p.total if p.total else 1.0
+        line = f"[{'#' * int(frac * 30):<30}] {p.done}/{p.total} runs, {p.failed} failed, ETA {eta_text}"
+        sys.stderr.write(f"\r{line}" if is_tty else f"{line}\n")
+        if is_tty and finished:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    import os
+
+    from teleopd.study.spec import load_spec
+    from teleopd.study.sweep import SweepOptions, run_sweep
+
+    spec = load_spec(args.spec)  # every problem of the spec before any run
+    options = SweepOptions(
+        workers=args.workers if args.workers is not None else max(1, os.cpu_count() or 1),
+        backend=args.backend,
+        ray_address=args.ray_address,
+        resume=args.resume,
+        keep_recordings=args.keep_recordings,
+        run_timeout_s=args.run_timeout_s,
+    )
+    stop = {"signal": 0}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop["signal"] = signum
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a second one must not cut the tidy stop short
+            signal.signal(sig, signal.SIG_IGN)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        outcome = run_sweep(
+            spec,
+            args.out,
+            options,
+            should_stop=lambda: stop["signal"] != 0,
+            on_progress=None if args.no_progress else _sweep_progress_printer(),
+        )
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(
+        f"{outcome.done}/{outcome.total} rows in {outcome.out_dir / 'results.csv'} ({outcome.failed} failed) "
+        f"in {outcome.wall_s:.1f} s"
+    )
+    if not outcome.complete:
+        print(f"stopped before the end: `teleopd sweep {args.spec} --out {args.out} --resume` flies the rest")
+        return 128 + stop["signal"] if stop["signal"] else EXIT_PROBLEM
+    return EXIT_OK
+
+
+def _cmd_sweep_report(args: argparse.Namespace) -> int:
+    from teleopd.study.report import format_table, load_sweep, write_report
+
+    sweep = load_sweep(args.dir)
+    figures, written, notes = write_report(sweep, args.out if args.out is not None else args.dir)
+    if args.json:
+        print(json.dumps(figures, indent=2))
+    else:
+        print(format_table(figures))
+        for note in notes:
+            print(f"note: {note}")
+        for path in written:
+            print(path)
     return EXIT_OK
 
 
@@ -797,6 +907,8 @@ _VERBS = {
     "replay": _cmd_replay,
     "check-config": _cmd_check_config,
     "sim": _cmd_sim,
+    "sweep": _cmd_sweep,
+    "sweep-report": _cmd_sweep_report,
     "run": _cmd_run,
     "report": _cmd_report,
     "compare": _cmd_compare,

@@ -25,6 +25,8 @@ from teleopd.daemon import Daemon, ServiceHooks
 from teleopd.errors import TeleopdError
 from teleopd.messages import COMMAND_TIMEOUT_S, CONTROL_COMMANDS
 from teleopd.ports import Clock
+from teleopd.record.memory import MemoryRecorder
+from teleopd.record.reader import Run
 from teleopd.record.writer import McapRecorder
 from teleopd.service import realtime
 from teleopd.wiring import RuntimeParams, ServiceParams, build_devices, load_params
@@ -41,6 +43,8 @@ class RunResult:
     sim_duration_s: float
     wall_s: float
     summary: dict[str, Any]
+    run: Run | None = None
+    """The run kept in memory when it was flown without a recording (``path`` is then ``<memory>``)."""
 
 
 def _metadata(params: RuntimeParams, extra: dict[str, str]) -> dict[str, dict[str, str]]:
@@ -59,7 +63,7 @@ def _metadata(params: RuntimeParams, extra: dict[str, str]) -> dict[str, dict[st
 def _run(
     params: RuntimeParams,
     clock: Clock,
-    out: Path,
+    out: Path | None,
     seed: int,
     duration_s: float | None,
     extra_meta: dict[str, str],
@@ -73,7 +77,9 @@ def _run(
     if apply_realtime:
         realtime.reset()
     devices = build_devices(params, clock, seed)
-    recorder = McapRecorder(out, queue_size=params.recorder_queue_size)
+    recorder: McapRecorder | MemoryRecorder = (
+        MemoryRecorder() if out is None else McapRecorder(out, queue_size=params.recorder_queue_size)
+    )
     recorder.start(_metadata(params, {"seed": str(seed), **extra_meta}))
     hooks = service.hooks if service is not None else None
     daemon = Daemon(
@@ -89,7 +95,7 @@ def _run(
         "starting",
         mode=params.mode.value,
         clock="virtual" if clock.is_virtual else "real",
-        recording=str(out),
+        recording=str(recorder.path),
         devices={
             n: params.raw.values["devices"][n]["driver"]
             for n in ("haptic_bus", "arm_bus", "autopilot", "mocap")
@@ -160,12 +166,13 @@ def _run(
         setpoints_sent=summary["setpoints_sent"],
         messages_written=stats.messages_written,
         messages_dropped=stats.messages_dropped,
-        recording=str(out),
+        recording=str(recorder.path),
         recording_error=daemon.recording_error,
     )
     if daemon.recording_error is not None:
         raise TeleopdError(daemon.recording_error)
-    return RunResult(out, clock.now(), time.perf_counter() - wall0, summary)
+    run = recorder.run() if isinstance(recorder, MemoryRecorder) else None
+    return RunResult(recorder.path, clock.now(), time.perf_counter() - wall0, summary, run)
 
 
 def run_simulation(
@@ -178,12 +185,20 @@ def run_simulation(
     duration_s: float | None = None,
     realtime: bool = False,
     progress: Callable[[float], Callable[[float], None]] | None = None,
+    recording: bool = True,
 ) -> RunResult:
-    """Fly ``scenario`` (a config overlay with a ``sim`` section) and record it to ``out``."""
+    """Fly ``scenario`` (a config overlay with a ``sim`` section) and record it to ``out``.
+
+    ``recording=False``: no file (``out`` is ignored); the run is kept in memory
+    (:class:`teleopd.record.memory.MemoryRecorder`) and returned as ``RunResult.run``, the same data
+    :func:`teleopd.record.reader.read_run` would read from the file (the sweep's runs without a recording).
+    """
     params = load_params([scenario, *config_files], list(overrides))
     if duration_s is None:
         duration_s = float(params.sim.duration_s)
-    if out is None:
+    if not recording:
+        out = None
+    elif out is None:
         out = SIM_OUT_DIR / f"{scenario.stem}_{params.mode.value}.mcap"
     clock: Clock = MonotonicClock() if realtime else VirtualClock()
     return _run(
