@@ -281,13 +281,34 @@ def landed_at_end(run: Run) -> bool | None:
 
 
 def count_lost_values(run: Run) -> int:
-    """Numeric values that are null or non-finite where their topic's schema does not allow null."""
+    """Numeric values that are null or non-finite where their topic's schema does not allow null.
+
+    A message that holds no null and no non-finite float loses nothing whatever its schema
+    (:func:`_has_no_loss`, a walk without the schema: ~10x cheaper); only the others are walked with it."""
     total = 0
     for topic, messages in run.messages.items():
         schema = TOPIC_SCHEMAS.get(topic)
         if schema is not None:
-            total += sum(_count_lost(schema, message) for message in messages)
+            total += sum(_count_lost(schema, message) for message in messages if not _has_no_loss(message))
     return total
+
+
+def _has_no_loss(value: Any) -> bool:
+    """True when ``value`` holds no None and no non-finite float at any depth (then :func:`_count_lost` is
+    0 for any schema); False also when unsure (the exact walk decides)."""
+    kind = type(value)
+    if kind is float:
+        return math.isfinite(value)
+    if kind is int or kind is str or kind is bool:
+        return True
+    if kind is dict:
+        return all(map(_has_no_loss, value.values()))
+    if kind is list:
+        try:
+            return math.isfinite(sum(value))  # numbers only: finite sum <=> every element finite
+        except (TypeError, OverflowError):
+            return all(map(_has_no_loss, value))
+    return False
 
 
 def _count_lost(schema: Mapping[str, Any], value: Any) -> int:

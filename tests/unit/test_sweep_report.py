@@ -1,0 +1,96 @@
+"""teleopd sweep-report (teleopd.study.report): each variant's figures over a small sweep, the ratio sample
+by sample, the counts, and the files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from teleopd.cli import main
+from teleopd.study.report import load_sweep, summarize
+from teleopd.study.results import METRICS, write_rows
+
+R, F = "sim.operator.reaction_time_s", "sim.plug.withdrawal_force_n"
+HEADER = ["run", "variant", "seed", R, F, *METRICS, "status", "error", "wall_s"]
+BASE_OVERSHOOT = [1.0, 2.0, 4.0, 0.5, 1.0]
+MINE_OVERSHOOT = [0.5, 1.5, 1.0, None, 2.0]  # run 3: released, never detected; run 4: failed
+
+
+def row(run: int, variant: str, overshoot: float | None, **more: Any) -> dict[str, Any]:
+    out: dict[str, Any] = dict.fromkeys(HEADER)
+    out.update(
+        run=run,
+        variant=variant,
+        seed=run,
+        status="ok",
+        wall_s=1.0,
+        detections_before_release=0,
+        t_release_s=17.0,
+        t_e_s=None if overshoot is None else 17.05,
+        detection_delay_s=None if overshoot is None else 0.05 * (run + 1),
+        overshoot_m=overshoot,
+    )
+    out[R] = 0.15 + 0.1 * run
+    out[F] = 5.0 + 4.0 * run
+    out.update(more)
+    return out
+
+
+@pytest.fixture
+def sweep_dir(tmp_path: Path) -> Path:
+    spec = {
+        "variants": {"baseline": {"mode": "baseline", "set": {}}, "mine": {"mode": "proposed", "set": {}}},
+        "parameters": {R: {"range": [0.15, 0.6]}, F: {"range": [5.0, 25.0]}},
+    }
+    (tmp_path / "spec.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
+    rows = [row(i, "baseline", v) for i, v in enumerate(BASE_OVERSHOOT)]
+    rows[1]["detections_before_release"] = 2
+    rows += [row(i, "mine", v) for i, v in enumerate(MINE_OVERSHOOT)]
+    rows[-1].update(status="failed", error="RuntimeError: boom")
+    write_rows(tmp_path / "results.csv", HEADER, rows)
+    return tmp_path
+
+
+def test_each_variant_has_median_p90_and_worst_of_overshoot_and_delay(sweep_dir: Path) -> None:
+    figures = summarize(load_sweep(sweep_dir))
+    base = figures["baseline"]["overshoot_m"]
+    assert base == {
+        "n": 5,
+        "median": 1.0,
+        "p90": pytest.approx(float(np.percentile(BASE_OVERSHOOT, 90))),
+        "worst": 4.0,
+    }
+    mine = figures["mine"]["overshoot_m"]  # the failed run's 2.0 is not used; run 3 has none
+    assert mine["n"] == 3 and mine["worst"] == 1.5 and mine["median"] == 1.0
+    assert figures["baseline"]["detection_delay_s"]["worst"] == pytest.approx(0.25)
+
+
+def test_the_ratio_is_taken_sample_by_sample_against_the_baseline(sweep_dir: Path) -> None:
+    ratio = summarize(load_sweep(sweep_dir))["mine"]["ratio_to_baseline"]
+    pairs = [0.5 / 1.0, 1.5 / 2.0, 1.0 / 4.0]  # runs 0-2 (run 3: no overshoot; run 4: failed)
+    assert ratio == {"n": 3, "median": 0.5, "p90": pytest.approx(float(np.percentile(pairs, 90)))}
+    assert "ratio_to_baseline" not in summarize(load_sweep(sweep_dir))["baseline"]
+
+
+def test_missed_and_early_detections_and_failed_runs_are_counted(sweep_dir: Path) -> None:
+    figures = summarize(load_sweep(sweep_dir))
+    assert figures["mine"]["missed_detections"] == 1
+    assert figures["mine"]["failed"] == 1
+    assert figures["baseline"]["detections_before_release"] == 1
+    assert figures["baseline"]["failed"] == 0
+
+
+def test_the_cli_prints_the_table_and_writes_summary_md_and_both_plots(
+    sweep_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "report"
+    assert main(["sweep-report", str(sweep_dir), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "overshoot / baseline, median" in printed and "0.5000" in printed
+    for name in ("summary.md", "overshoot_vs_reaction.png", "ratio_map.png"):
+        assert (out / name).stat().st_size > 0
+    assert "![ratio_map.png](ratio_map.png)" in (out / "summary.md").read_text()
