@@ -125,9 +125,7 @@ def test_a_sweep_row_equals_the_report_of_the_same_run_flown_by_teleopd_sim(
     # then every metric of the report is the sweep row's, with and without a recording
     assert report["t_e_s"] is not None and report["overshoot_m"] is not None  # a run with a recovery
     for name in ("memory", "recorded"):
-        row = pd.read_csv(
-            tmp_path / name / "results.csv", keep_default_na=False, float_precision="round_trip"
-        ).iloc[0]
+        row = pd.read_csv(tmp_path / name / "results.csv", keep_default_na=False).iloc[0]
         assert row["status"] == "ok"
         for key, value in report.items():
             cell = row[key]
