@@ -133,3 +133,29 @@ def test_a_stop_returns_with_the_rows_finished_so_far(monkeypatch: pytest.Monkey
     complete, rows = fly_all([task(i) for i in range(6)], 1, stop_after=2)
     assert not complete
     assert [r["run"] for r in rows] == [0, 1]
+
+
+def test_only_the_k_worst_recordings_of_each_variant_are_kept(tmp_path: Path) -> None:
+    from teleopd.study.sweep import _KeptRecordings
+
+    kept = _KeptRecordings(2, tmp_path)
+    rows = [
+        {"run": 0, "variant": "a", "status": "ok", "overshoot_m": 0.5},
+        {"run": 1, "variant": "a", "status": "ok", "overshoot_m": 0.9},
+        {"run": 2, "variant": "a", "status": "ok", "overshoot_m": 0.1},
+        {"run": 3, "variant": "a", "status": "ok", "overshoot_m": None},  # missed detection: worse
+        {"run": 4, "variant": "b", "status": "failed", "overshoot_m": None},
+        {"run": 5, "variant": "b", "status": "ok", "overshoot_m": 0.2},
+        {"run": 6, "variant": "b", "status": "ok", "overshoot_m": 0.1},
+    ]
+    for r in rows:
+        kept.path(r).write_bytes(b"mcap")
+        kept.offer(r)
+    (tmp_path / "run00007_a.mcap").write_bytes(b"cut short by a stop")
+    kept.tidy(rows)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "run00001_a.mcap",
+        "run00003_a.mcap",
+        "run00004_b.mcap",
+        "run00005_b.mcap",
+    ]
