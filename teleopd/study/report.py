@@ -9,7 +9,8 @@ counted):
   parameters and world seed), over the runs where both are ok and have an overshoot: median and 90th
   percentile. The baseline: the variant named ``baseline``, else the first of mode ``baseline``;
 - ``detections_before_release``: runs with at least one detection before the release (the report's
-  field), and ``missed``: runs with a release and no detection;
+  field), ``missed_detections``: runs with a release and no detection, ``no_release``: runs where the
+  plug never came out (no release within the run: nothing to detect);
 - ``failed``: rows with status ``failed``.
 
 Plots: ``overshoot_vs_reaction.png`` (overshoot over the operator's reaction time, each variant, with the
@@ -146,6 +147,7 @@ def summarize(sweep: Sweep) -> dict[str, Any]:
         entry["detections_before_release"] = sum(
             1 for r in ok if (r.get("detections_before_release") or 0) > 0
         )
+        entry["no_release"] = sum(1 for r in ok if r.get("t_release_s") is None)
         entry["missed_detections"] = sum(
             1 for r in ok if r.get("t_release_s") is not None and r.get("t_e_s") is None
         )
@@ -167,6 +169,7 @@ _TABLE_ROWS: tuple[tuple[str, str], ...] = (
     ("ratio_to_baseline.n", "samples in the ratio"),
     ("detections_before_release", "runs with a detection before the release"),
     ("missed_detections", "missed detections (release, no detection)"),
+    ("no_release", "runs where the plug never came out"),
     ("failed", "failed runs"),
 )
 

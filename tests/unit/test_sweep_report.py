@@ -51,6 +51,7 @@ def sweep_dir(tmp_path: Path) -> Path:
     rows[1]["detections_before_release"] = 2
     rows += [row(i, "mine", v) for i, v in enumerate(MINE_OVERSHOOT)]
     rows[-1].update(status="failed", error="RuntimeError: boom")
+    rows.append(row(5, "mine", None, t_release_s=None))  # the plug never came out
     write_rows(tmp_path / "results.csv", HEADER, rows)
     return tmp_path
 
@@ -79,6 +80,7 @@ def test_the_ratio_is_taken_sample_by_sample_against_the_baseline(sweep_dir: Pat
 def test_missed_and_early_detections_and_failed_runs_are_counted(sweep_dir: Path) -> None:
     figures = summarize(load_sweep(sweep_dir))
     assert figures["mine"]["missed_detections"] == 1
+    assert figures["mine"]["no_release"] == 1 and figures["baseline"]["no_release"] == 0
     assert figures["mine"]["failed"] == 1
     assert figures["baseline"]["detections_before_release"] == 1
     assert figures["baseline"]["failed"] == 0
