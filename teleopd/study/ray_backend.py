@@ -5,7 +5,8 @@ Each run is one Ray task (one CPU, no retries: a run that fails is a row, not a 
 :func:`teleopd.study.task.fly`, the function the local backend calls; at most ``workers`` are in flight,
 the next submitted as a row arrives. ``address``: None starts a local Ray instance (or joins the one
 ``RAY_ADDRESS`` or ``ray start`` on this machine names, as :func:`ray.init` does), else the cluster's
-address (``auto``, ``ray://host:10001``); a Ray already initialised in this process (a test's) is used as
+address (``auto``, ``ray://host:10001``); the SIGTERM handler ray.init replaces is put back (the
+sweep's clean stop); a Ray already initialised in this process (a test's) is used as
 it is. Every node needs teleopd importable (the same code: the rows are then the same as the local
 backend's). A task Ray reports failed (a crashed worker) and a run still in flight
 ``HARD_TIMEOUT_GRACE_S`` past its timeout (cancelled) are failed rows.
@@ -13,6 +14,8 @@ backend's). A task Ray reports failed (a crashed worker) and a run still in flig
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -42,7 +45,10 @@ def run_ray(
         ) from exc
     started = False
     if not ray.is_initialized():
+        sigterm = signal.getsignal(signal.SIGTERM)
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, sigterm)  # ray.init replaces it; the sweep's stop needs it
         started = True
     remote = ray.remote(num_cpus=1, max_retries=0)(_fly_in_ray)
     pending = list(tasks)
