@@ -47,7 +47,7 @@ def run_ray(
     if not ray.is_initialized():
         sigterm = signal.getsignal(signal.SIGTERM)
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
-        if threading.current_thread() is threading.main_thread():
+        if sigterm is not None and threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, sigterm)  # ray.init replaces it; the sweep's stop needs it
         started = True
     remote = ray.remote(num_cpus=1, max_retries=0)(_fly_in_ray)
