@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _host import speed_line
+from _host import figure, speed_line
 
 from teleopd.config import resolve_scenario
 from teleopd.record.logs import configure_logging
@@ -106,6 +106,9 @@ def main() -> None:
             f"({off_wall:.2f} s wall a run), on {on:.1f} ({on_wall:.2f} s wall a run, the writer "
             f"process's CPU counted): off / on = {off / on:.2f}"
         )
+        figure(f"sweep: runs per core-minute, recording off ({args.duration:g} s runs)", round(off, 1), "")
+        figure(f"sweep: runs per core-minute, recording on ({args.duration:g} s runs)", round(on, 1), "")
+        figure("sweep: recording off / on speed", round(off / on, 2), "x", ">= x1.5", off / on >= 1.5)
         for label, where in (("recording on", directory), ("recording off", None)):
             parts = breakdown(args.duration, where)
             print(
@@ -122,6 +125,14 @@ def main() -> None:
         print(
             f"local pool, {len(tasks)} runs: 1 worker {walls[1]:.1f} s, 2 workers {walls[2]:.1f} s wall: "
             f"parallel efficiency {walls[1] / (2 * walls[2]):.2f}"
+        )
+        efficiency = round(walls[1] / (2 * walls[2]), 2)
+        figure(
+            "sweep: local pool parallel efficiency, 2 workers vs 1",
+            efficiency,
+            "",
+            ">= 0.85",
+            efficiency >= 0.85,
         )
 
 
