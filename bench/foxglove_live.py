@@ -240,7 +240,30 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def run_case(case: str, duration_s: float, hold_s: float) -> dict[str, Any]:
+def run_client(kind: str, port: int, duration_s: float, hold_s: float, nice: int) -> dict[str, Any]:
+    """The client of a case, in this process (``nice`` 0) or in a child process at that niceness (the
+    ground station's client does not share the flight computer's cores; ``--client-nice`` approximates
+    that on one machine). Its CPU seconds are in ``cpu_s``."""
+    if nice == 0:
+        cpu0 = os.times()
+        clients = asyncio.run(client(kind, port, duration_s, hold_s))
+        cpu1 = os.times()
+        return {**clients, "cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)}
+    spec = json.dumps({"kind": kind, "port": port, "hold_s": hold_s})
+    done = subprocess.run(
+        [sys.executable, __file__, "--client", spec, "--duration", str(duration_s)],
+        capture_output=True,
+        text=True,
+        timeout=duration_s + 120,
+        preexec_fn=lambda: os.nice(nice),
+    )
+    lines = [ln for ln in done.stdout.splitlines() if ln.startswith("CLIENT ")]
+    if done.returncode != 0 or not lines:
+        raise SystemExit(f"the client failed (exit {done.returncode}):\n{done.stderr[-2000:]}")
+    return dict(json.loads(lines[-1][len("CLIENT ") :]))
+
+
+def run_case(case: str, duration_s: float, hold_s: float, client_nice: int = 0) -> dict[str, Any]:
     enabled, kind, more = CASES[case]
     port = free_port()
     overrides = [
@@ -258,10 +281,7 @@ def run_case(case: str, duration_s: float, hold_s: float) -> dict[str, Any]:
     clients: dict[str, Any] = {}
     try:
         if kind != "none":
-            cpu0 = os.times()
-            clients = asyncio.run(client(kind, port, duration_s, hold_s))
-            cpu1 = os.times()
-            clients["cpu_s"] = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
+            clients = run_client(kind, port, duration_s, hold_s, client_nice)
         out, err = proc.communicate(timeout=duration_s + 120)
     finally:
         if proc.poll() is None:
@@ -303,7 +323,7 @@ def _median(values: list[float]) -> float:
     return ordered[mid] if len(ordered) % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
 
 
-def summarize(results: dict[str, list[dict[str, Any]]]) -> None:
+def summarize(results: dict[str, list[dict[str, Any]]], tag: str = "") -> None:
     """Per case, the median over the rounds of each task's rate, p99 lateness and overruns, and the
     ratio of the p99 to the ``off`` case's (when it ran)."""
     print("medians over the rounds (ratio of p99 to off's):")
@@ -327,7 +347,7 @@ def summarize(results: dict[str, list[dict[str, Any]]]) -> None:
         live = f"; sent {_median(sent):.0f} dropped {_median(dropped):.0f}" if sent else ""
         print(f"  {case:<6} " + " | ".join(parts) + live)
         rate = round(_median([r["tasks"]["haptic"]["rate_hz"] for r in runs]), 1)
-        figure(f"live view {case}: haptic rate (median of {len(runs)})", rate, "Hz")
+        figure(f"live view {case}{tag}: haptic rate (median of {len(runs)})", rate, "Hz")
         if reference and case != "off":
             p99 = _median([r["tasks"]["haptic"]["lateness_p99_s"] for r in runs])
             p99_off = _median([r["tasks"]["haptic"]["lateness_p99_s"] for r in reference])
@@ -335,14 +355,14 @@ def summarize(results: dict[str, list[dict[str, Any]]]) -> None:
                 ratio = round(p99 / p99_off, 2)
                 goal = "<= x1.1" if case in ("idle", "churn") else ""
                 figure(
-                    f"live view {case}: haptic lateness p99 / off's",
+                    f"live view {case}{tag}: haptic lateness p99 / off's",
                     ratio,
                     "x",
                     goal,
                     ratio <= 1.1 if goal else None,
                 )
         if dropped:
-            figure(f"live view {case}: messages dropped by teleopd", int(_median(dropped)), "")
+            figure(f"live view {case}{tag}: messages dropped by teleopd", int(_median(dropped)), "")
 
 
 def main() -> None:
@@ -354,11 +374,28 @@ def main() -> None:
         "--repeat", type=int, default=2, help="rounds of all the cases, interleaved (medians at the end)"
     )
     parser.add_argument("--skip-micro", action="store_true", help="leave out the per-message costs")
+    parser.add_argument(
+        "--client-nice",
+        type=int,
+        default=0,
+        help="run the client in a child process at this niceness (0: in this process, as before)",
+    )
     parser.add_argument("--child", help=argparse.SUPPRESS)
+    parser.add_argument("--client", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
         print("RESULT " + json.dumps(child(json.loads(args.child), args.duration)))
         return
+    if args.client is not None:
+        c = json.loads(args.client)
+        cpu0 = os.times()
+        result = asyncio.run(client(c["kind"], c["port"], args.duration, c["hold_s"]))
+        cpu1 = os.times()
+        result["cpu_s"] = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
+        print("CLIENT " + json.dumps(result))
+        return
+    if not 0 <= args.client_nice <= 19:
+        parser.error(f"--client-nice: found {args.client_nice}, expected 0..19")
     cases = [c for c in args.cases.split(",") if c]
     unknown = [c for c in cases if c not in CASES]
     if unknown:
@@ -384,10 +421,10 @@ def main() -> None:
     for n in range(max(1, args.repeat)):
         print(f"round {n + 1}")
         for case in cases:
-            results[case].append(run_case(case, args.duration, args.hold))
+            results[case].append(run_case(case, args.duration, args.hold, args.client_nice))
             show(case, results[case][-1])
     print(speed_line("after"))
-    summarize(results)
+    summarize(results, f" (client at nice {args.client_nice})" if args.client_nice else "")
 
 
 if __name__ == "__main__":

@@ -56,8 +56,8 @@ BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("table3.py", ("--seeds", "10"), ("--seeds", "1", "--cases", "baseline", "keep"), 3600),
     Benchmark("detection.py", ("--seeds", "10"), ("--seeds", "1"), 3600),
     Benchmark("sweep.py", (), ("--runs", "1", "--duration", "2"), 3600),
-    Benchmark("foxglove_live.py", ("--duration", "15", "--repeat", "2"), ("--duration", "2", "--repeat", "1"),
-              1800),
+    Benchmark("foxglove_live.py", ("--duration", "15", "--repeat", "2", "--client-nice", "19"),
+              ("--duration", "2", "--repeat", "1"), 1800),
 )  # fmt: skip
 """Every benchmark, in the order run (the cheap ones first)."""
 

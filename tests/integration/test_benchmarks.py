@@ -96,3 +96,26 @@ def test_run_all_refuses_an_unknown_benchmark_name_and_lists_the_known_ones(tmp_
     assert done.returncode == 2
     assert "--only: unknown nope; expected some of control_step" in done.stderr
     assert not (tmp_path / "b.md").exists()
+
+
+def test_the_live_view_benchmark_runs_its_client_in_a_niced_child_process() -> None:
+    args, pattern = CASES["foxglove_live.py"]
+    done = subprocess.run(
+        [sys.executable, str(BENCH / "foxglove_live.py"), *args, "--client-nice", "5"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert re.search(pattern, done.stdout), done.stdout[-2000:]
+    assert "live view churn (client at nice 5): haptic lateness p99 / off's" in done.stdout
+
+
+def test_the_live_view_benchmark_refuses_a_niceness_outside_0_to_19() -> None:
+    done = subprocess.run(
+        [sys.executable, str(BENCH / "foxglove_live.py"), "--client-nice", "25"],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2
+    assert "--client-nice: found 25, expected 0..19" in done.stderr
