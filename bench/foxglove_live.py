@@ -149,9 +149,14 @@ async def client(kind: str, port: int, duration_s: float, hold_s: float) -> dict
                 break
         except OSError:
             time.sleep(0.05)
+    import websockets
+
     until = time.monotonic() + duration_s
     if kind == "watch":
-        await _session(port, max(0.0, until - time.monotonic()), False, frames)
+        # A client in a child process starts later than the daemon and may outlive it: the server's
+        # close at the daemon's stop ends the session.
+        with contextlib.suppress(websockets.ConnectionClosed):
+            await _session(port, max(0.0, until - time.monotonic()), False, frames)
         return {"rounds": 1, "frames": frames[0], "failures": 0}
     for n in range(100_000):
         if time.monotonic() + hold_s > until:
@@ -159,7 +164,7 @@ async def client(kind: str, port: int, duration_s: float, hold_s: float) -> dict
         try:
             await _session(port, hold_s, abrupt=n % 2 == 1, frames=frames)
             rounds += 1
-        except (OSError, TimeoutError, json.JSONDecodeError):
+        except (OSError, TimeoutError, json.JSONDecodeError, websockets.ConnectionClosed):
             failures += 1
             await asyncio.sleep(0.05)
     return {"rounds": rounds, "frames": frames[0], "failures": failures}
