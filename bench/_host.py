@@ -66,6 +66,26 @@ def speed_line(when: str) -> str:
     )
 
 
+TIMING_FIELDS = (
+    "rate_hz",
+    "target_hz",
+    "ticks",
+    "lateness_p50_s",
+    "lateness_p99_s",
+    "lateness_max_s",
+    "overruns",
+    "max_gap_s",
+)
+"""The fields of a task's statistics (a daemon summary's ``tasks[name]``) a benchmark child reports."""
+
+
+def task_timing(
+    tasks: dict[str, dict[str, float]], names: tuple[str, ...] = ("haptic", "control")
+) -> dict[str, dict[str, float]]:
+    """``TIMING_FIELDS`` of the named tasks of a daemon summary's ``tasks``."""
+    return {name: {k: tasks[name][k] for k in TIMING_FIELDS} for name in names}
+
+
 def _append(record: dict[str, object]) -> None:
     path = os.environ.get(FIGURES_ENV)
     if not path:

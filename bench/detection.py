@@ -30,7 +30,7 @@ from _host import figure, speed_line
 
 from teleopd.config import resolve_scenario
 from teleopd.record.reader import Run, read_run, series
-from teleopd.report import compute_report
+from teleopd.report import compute_report, delay_after, detection_instants
 from teleopd.runner import run_simulation
 
 IN_THE_AIR = ["sim.autopilot.start=air_offboard", "console.actions=[]"]
@@ -64,20 +64,11 @@ def fly(name: str, overrides: list[str], seed: int, duration_s: float, out_dir: 
     return run
 
 
-def detection_instants(run: Run) -> list[float]:
-    """The distinct t_e of the run's detections, in order [s]."""
-    return sorted({float(m["t_e"]) for m in run.messages.get("/phase", []) if m.get("t_e") is not None})
-
-
 def pull(rate_hz: float, seed: int, extra: list[str], out_dir: str) -> tuple[float, int, float | None, int]:
     """(rate, seed, delay after the release [s] or None, detections before the release) of one pull."""
     run = fly(f"pull_{rate_hz:g}", [f"sim.mocap.rate_hz={rate_hz}", *extra], seed, PULL_DURATION_S, out_dir)
     r = compute_report(run)
-    delay: float | None = None
-    if r.t_release_s is not None:
-        later = [t for t in detection_instants(run) if t >= r.t_release_s]
-        delay = later[0] - r.t_release_s if later else None
-    return rate_hz, seed, delay, r.detections_before_release
+    return rate_hz, seed, delay_after(run, r.t_release_s), r.detections_before_release
 
 
 def hover(seed: int, extra: list[str], out_dir: str) -> tuple[int, int, float, float]:

@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _host import figure, speed_line
+from _host import figure, speed_line, task_timing
 
 CASES: dict[str, tuple[bool, str, list[str]]] = {
     "off": (False, "none", []),
@@ -81,22 +81,7 @@ def child(spec: dict[str, Any], duration_s: float) -> dict[str, Any]:
     tasks = result.summary["tasks"]
     live = views[0].statistics() if views and views[0] is not None else None
     return {
-        "tasks": {
-            name: {
-                k: tasks[name][k]
-                for k in (
-                    "rate_hz",
-                    "target_hz",
-                    "ticks",
-                    "lateness_p50_s",
-                    "lateness_p99_s",
-                    "lateness_max_s",
-                    "overruns",
-                    "max_gap_s",
-                )
-            }
-            for name in ("haptic", "control")
-        },
+        "tasks": task_timing(tasks),
         "sent": None if live is None else live.sent,
         "dropped": None if live is None else live.dropped,
         "live_error": None if live is None else live.error,

@@ -38,6 +38,7 @@ from teleopd.report import (
     PAPER_OVERSHOOT_PROPOSED_M,
     PAPER_OVERSHOOT_RATIO,
     compute_report,
+    delay_after,
     resolve_recovery_duration_s,
 )
 from teleopd.runner import run_simulation
@@ -88,11 +89,7 @@ def fly(case: str, seed: int, out_dir: str) -> tuple[str, int, Figures]:
         cos_tilt = np.cos(euler[window, 0]) * np.cos(euler[window, 1])
         tilts = np.arccos(np.clip(cos_tilt[np.isfinite(cos_tilt)], -1.0, 1.0))
         tilt = float(tilts.max()) if tilts.size else None
-    after: float | None = None
-    if r.t_release_s is not None:
-        t_es = sorted({float(m["t_e"]) for m in run.messages["/phase"] if m.get("t_e") is not None})
-        later = [t_e for t_e in t_es if t_e >= r.t_release_s]
-        after = later[0] - r.t_release_s if later else None
+    after = delay_after(run, r.t_release_s)
     out.unlink()
     figures = Figures(
         r.overshoot_m,

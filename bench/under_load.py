@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _host import figure, speed_line
+from _host import figure, speed_line, task_timing
 
 CASES: dict[str, tuple[bool, list[str]]] = {
     "quiet-none": (False, []),
@@ -93,22 +93,7 @@ def child(spec: dict[str, Any], duration_s: float) -> dict[str, Any]:
     rt = timing[-1].get("realtime", {}) if timing else {}
     worst = max(pauses, default=(0.0, -1))
     return {
-        "tasks": {
-            name: {
-                k: tasks[name][k]
-                for k in (
-                    "rate_hz",
-                    "target_hz",
-                    "ticks",
-                    "lateness_p50_s",
-                    "lateness_p99_s",
-                    "lateness_max_s",
-                    "overruns",
-                    "max_gap_s",
-                )
-            }
-            for name in ("haptic", "control")
-        },
+        "tasks": task_timing(tasks),
         "bus": devices,
         "gc_max_pause_s": worst[0],
         "gc_max_pause_generation": worst[1],
@@ -204,27 +189,12 @@ def show(world: str, case: str, r: dict[str, Any]) -> None:
     share = round(100.0 * h["overruns"] / max(1, h["ticks"] + h["overruns"]), 2)
     tag = f"{world} world, {case}"
     # The goals hold for the fifo cases under load; the others are the comparison.
-    figure(
-        f"haptic rate ({tag})",
-        rate,
-        "Hz",
-        ">= 499 Hz" if fifo_loaded else "",
-        rate >= 499 if fifo_loaded else None,
-    )
-    figure(
-        f"haptic lateness p99 ({tag})",
-        p99_ms,
-        "ms",
-        "<= 0.3 ms" if fifo_loaded else "",
-        p99_ms <= 0.3 if fifo_loaded else None,
-    )
-    figure(
-        f"haptic overruns ({tag})",
-        share,
-        "%",
-        "<= 0.1 %" if fifo_loaded else "",
-        share <= 0.1 if fifo_loaded else None,
-    )
+    for label, value, unit, goal, met in (
+        ("haptic rate", rate, "Hz", ">= 499 Hz", rate >= 499),
+        ("haptic lateness p99", p99_ms, "ms", "<= 0.3 ms", p99_ms <= 0.3),
+        ("haptic overruns", share, "%", "<= 0.1 %", share <= 0.1),
+    ):
+        figure(f"{label} ({tag})", value, unit, goal if fifo_loaded else "", met if fifo_loaded else None)
     figure(f"longest GC pause ({tag})", round(r["gc_max_pause_s"] * 1e3, 2), "ms")
 
 

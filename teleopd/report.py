@@ -253,12 +253,25 @@ def takeover_figures(run: Run, t_to: float) -> tuple[float | None, float | None]
     return deviation, change
 
 
+def detection_instants(run: Run) -> list[float]:
+    """The distinct detection instants (``/phase.t_e``) of the run, in order [s]."""
+    return sorted({float(m["t_e"]) for m in run.messages.get("/phase", []) if m.get("t_e") is not None})
+
+
 def detections_before(run: Run, t_release_s: float | None) -> int:
     """Distinct detection instants (``/phase.t_e``) before ``t_release_s``; 0 when it is None."""
     if t_release_s is None:
         return 0
-    instants = {float(m["t_e"]) for m in run.messages.get("/phase", []) if m.get("t_e") is not None}
-    return sum(1 for t in instants if t < t_release_s)
+    return sum(1 for t in detection_instants(run) if t < t_release_s)
+
+
+def delay_after(run: Run, t_release_s: float | None) -> float | None:
+    """``t_e - t_release`` of the first detection at or after ``t_release_s`` [s]; None when there is no
+    release or no detection after it (unlike ``detection_delay_s``, an earlier false detection is skipped)."""
+    if t_release_s is None:
+        return None
+    later = [t for t in detection_instants(run) if t >= t_release_s]
+    return later[0] - t_release_s if later else None
 
 
 def disarmed_s(run: Run) -> float | None:
