@@ -8,7 +8,9 @@
    no intent (``sim.operator.hover_duration_s`` longer than the run), on the same seeds: the detections
    (each one a recovery flight for nothing) and the margin, the largest trigger statistic
    (``-(f^ . f_dot^)/||f^||`` for ``detector.trigger: decrease``) after the first 2 s, against the
-   threshold.
+   threshold. It is computed from the recording, with the detection observer's force for f^ (the
+   detector itself uses its Kalman filter's force, which is not recorded): close to, not equal to, the
+   statistic the detector tested.
 
 No assertion (design: benchmarks measure and print). ``python bench/detection.py [--seeds 10] [--jobs 2]``
 (10 seeds: 40 runs, ~5-10 min with 2 jobs). ``--set KEY=VALUE`` applies to every run (e.g. to try
