@@ -101,10 +101,11 @@ haptic:
 
 mocap_filter:                      # constant-velocity Kalman filter on the mocap position -> p, v
   position_noise_m: 0.0002         # std of one mocap position sample (a calibrated OptiTrack rigid body)
-  acceleration_psd_m2_s3: 2.0      # spectral density of the white acceleration; lower: less velocity noise, more lag. 0.5 would cut the velocity noise the detection observer amplifies (and the take-over's thrust noise: seed 3 13.2 % of m^ g instead of 15.9 %) but tightens gate_sigma's gate so that a touchdown at landing speed is rejected as a bad frame (a re-acquisition on the ground): not changed until the gate has its own acceleration bound
-  gate_sigma: 5.0                  # a pose whose innovation exceeds this many std of its predicted spread is rejected (the filter holds its prediction; mocap_pose_rejected). At 120 Hz with the values above: 4.6 mm; chi(3 dof) > 5 by chance: once in ~9 min of poses
+  acceleration_psd_m2_s3: 0.5      # spectral density of the white acceleration; lower: less velocity noise, more lag (a hovering UAM: ~1 m/s^2 changing over ~0.5 s). 0.5 against 2: mocap velocity noise 0.026 instead of 0.037 m/s at 120 Hz, the take-over's thrust noise 1.8 instead of 2.6 % of m^ g (seed 3). The gate below does not depend on it
+  gate_sigma: 5.0                  # a pose whose innovation exceeds this many std of the estimate's own spread (prediction and sample, ~0.5 mm at 120 Hz), plus the motion allowances below, is rejected (the filter holds its prediction; mocap_pose_rejected). At 120 Hz with the values here: ~9 mm
   max_speed_m_s: 5.0               # a pose implying a faster motion from the last estimate is rejected [m/s] (a UAM in a mocap room: recoveries < 1.5 m/s, operator v_max 0.4 m/s)
-  max_accel_m_s2: 20.0             # a pose whose innovation beyond the estimate's own spread implies a larger acceleration is rejected [m/s^2] (~2 g; bounds the gate after lost frames)
+  max_velocity_step_m_s: 0.7       # the gate allows for a velocity change this large within one frame [m/s]: a touchdown at PX4's MPC_LAND_SPEED (0.7 m/s) on stiff legs stops the vehicle between two poses (the simulated ground stops it in one step: innovation 5.7 mm at 120 Hz)
+  max_accel_m_s2: 20.0             # and for an acceleration this large over the interval [m/s^2] (~2 g; what widens the gate after lost frames)
   reacquire_frames: 6              # this many consecutive poses consistent with each other (not with the filter: Motive re-solved the body), or the first ones at start / after a gap, (re-)initialise the filter; setpoints are withheld meanwhile (6 frames: 50 ms at 120 Hz)
   reinit_after_s: 0.1              # a pose captured longer than this after the last accepted one starts a re-initialisation (a lost stream, a stalled daemon) instead of an update [s] (= safety.mocap_timeout_s)
 

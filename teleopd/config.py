@@ -465,6 +465,7 @@ SCHEMA = Section(
                 "acceleration_psd_m2_s3": number(positive=True, max=10_000.0, unit="m^2/s^3"),
                 "gate_sigma": number(positive=True, max=1000.0, unit="sigma"),
                 "max_speed_m_s": number(positive=True, max=100.0, unit="m/s"),
+                "max_velocity_step_m_s": number(positive=True, max=100.0, unit="m/s"),
                 "max_accel_m_s2": number(positive=True, max=1000.0, unit="m/s^2"),
                 "reacquire_frames": integer(positive=True, max=1000, unit="frames"),
                 "reinit_after_s": number(positive=True, max=60.0, unit="s"),

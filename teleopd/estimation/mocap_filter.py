@@ -9,13 +9,14 @@ controller queries the estimate extrapolated to its own tick time.
 Plausibility (design rule 15; :func:`mocap_track_step`, the daemon's entry): each pose is judged against
 the filter's prediction before it is applied. Rejected (the filter holds its prediction) when
 
-* the innovation ``nu = z - p_pred`` exceeds ``gate_sigma`` standard deviations of its predicted
-  spread (``||nu|| > gate_sigma * sqrt(S)``, S the innovation variance per axis; the three axes share it),
-* the implied speed from the last estimate, ``||z - p|| / dt``, exceeds ``max_speed_m_s``, or
-* the implied acceleration exceeds ``max_accel_m_s2``: the innovation beyond ``gate_sigma`` deviations
-  of the estimate's own spread (the prediction's and the sample's, without the white-acceleration term)
-  is taken as ``a dt^2 / 2`` (this bounds the gate after a few lost frames, where the white-acceleration
-  model alone lets it grow as dt^1.5).
+* the innovation ``nu = z - p_pred`` exceeds what noise and physical motion allow (``gate``):
+  ``gate_sigma`` standard deviations of the estimate's own spread (the prediction's and the sample's; the
+  three axes share it), plus the motion the prediction cannot know of: a velocity change of up to
+  ``max_velocity_step_m_s`` at the start of the interval (a touchdown or a bump stops the vehicle within
+  a frame) and an acceleration of up to ``max_accel_m_s2`` over it: ``||nu|| > gate_sigma sqrt(S_0) +
+  dv_max dt + a_max dt^2 / 2``. The gate does not use the filter's white-acceleration density, so the
+  filter can be tuned for smoothness (a low density) without rejecting real motion; or
+* the implied speed from the last estimate, ``||z - p|| / dt``, exceeds ``max_speed_m_s``.
 
 Re-acquisition: poses the filter rejects are tracked by a second filter (the *candidate*), started on the
 first of them and judged by the same tests; a pose inconsistent with the candidate restarts it. After
@@ -46,8 +47,10 @@ class MocapFilterParams:
     """Innovation gate [std of the predicted innovation] (config ``mocap_filter.gate_sigma``)."""
     max_speed_m_s: float = math.inf
     """Largest speed a pose may imply from the last estimate [m/s]."""
+    max_velocity_step_m_s: float = math.inf
+    """Largest velocity change within one frame the gate allows for [m/s] (a touchdown, a bump)."""
     max_accel_m_s2: float = math.inf
-    """Largest acceleration the innovation beyond the noise may imply [m/s^2]."""
+    """Largest acceleration the gate allows for over the interval [m/s^2]."""
     reacquire_frames: int = 1
     """Consecutive mutually consistent poses that (re-)initialise the filter (module docstring)."""
     reinit_after_s: float = math.inf
@@ -136,7 +139,7 @@ class MocapVerdict(StrEnum):
     REACQUIRED = "reacquired"
     """The filter was (re-)initialised on the last ``reacquire_frames`` consistent poses (this one too)."""
     REJECTED = "rejected"
-    """Inconsistent with the filter (gate, speed or acceleration): the filter holds its prediction."""
+    """Inconsistent with the filter (gate or speed): the filter holds its prediction."""
     PENDING = "pending"
     """The filter is being (re-)initialised (no estimate yet, or after a gap): kept as a candidate."""
     OLD = "old"
@@ -164,7 +167,7 @@ class MocapTrack:
 @fast_frozen_init
 @dataclass(frozen=True)
 class MocapCheck:
-    """Why a pose was judged so: ``reason`` is ``gate`` | ``speed`` | ``accel`` (REJECTED), ``gap`` |
+    """Why a pose was judged so: ``reason`` is ``gate`` | ``speed`` (REJECTED), ``gap`` |
     ``start`` (PENDING / REACQUIRED after a gap or at start), ``jump`` (REACQUIRED after rejections) or
     ``""``; ``innovation_m`` the innovation's norm against the filter's prediction [m] (NaN without one),
     ``gate_m`` the largest innovation the tests allowed [m] (NaN without one)."""
@@ -183,27 +186,25 @@ def mocap_track_init() -> MocapTrack:
 def _judge(
     state: MocapFilterState, stamp_s: float, z: tuple[float, float, float], params: MocapFilterParams
 ) -> tuple[str, float, float]:
-    """("" when consistent else gate | speed | accel, innovation norm [m], allowed innovation [m]) of the
-    pose ``z`` at ``stamp_s`` against ``state`` (which has a sample older than ``stamp_s``)."""
+    """("" when consistent else gate | speed, innovation norm [m], allowed innovation [m]) of the pose
+    ``z`` at ``stamp_s`` against ``state`` (which has a sample older than ``stamp_s``)."""
     assert state.stamp_s is not None
     dt = stamp_s - state.stamp_s
     p0, p1, p2 = state.p_m.tolist()
     v0, v1, v2 = state.v_m_s.tolist()
     i0, i1, i2 = z[0] - (p0 + dt * v0), z[1] - (p1 + dt * v1), z[2] - (p2 + dt * v2)
     innovation = math.sqrt(i0 * i0 + i1 * i1 + i2 * i2)
-    q = params.acceleration_psd_m2_s3
     known = state.p00 + 2 * dt * state.p01 + dt * dt * state.p11 + params.position_noise_m**2
-    gate = params.gate_sigma * math.sqrt(known + q * dt**3 / 3.0)
-    # The same spread without the white-acceleration term, plus what the largest acceleration adds.
-    accel_gate = params.gate_sigma * math.sqrt(known) + 0.5 * params.max_accel_m_s2 * dt * dt
-    allowed = min(gate, accel_gate)
-    d0, d1, d2 = z[0] - p0, z[1] - p1, z[2] - p2
-    if innovation > gate:
+    allowed = (
+        params.gate_sigma * math.sqrt(known)
+        + params.max_velocity_step_m_s * dt
+        + 0.5 * params.max_accel_m_s2 * dt * dt
+    )
+    if innovation > allowed:
         return "gate", innovation, allowed
+    d0, d1, d2 = z[0] - p0, z[1] - p1, z[2] - p2
     if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) > params.max_speed_m_s * dt:
         return "speed", innovation, allowed
-    if innovation > accel_gate:
-        return "accel", innovation, allowed
     return "", innovation, allowed
 
 

@@ -3,6 +3,8 @@ tests reject a bad pose, re-acquire after a sustained jump and restart after a g
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -61,6 +63,7 @@ G = MocapFilterParams(
     acceleration_psd_m2_s3=2.0,
     gate_sigma=5.0,
     max_speed_m_s=5.0,
+    max_velocity_step_m_s=0.7,
     max_accel_m_s2=20.0,
     reacquire_frames=6,
     reinit_after_s=0.1,
@@ -114,7 +117,7 @@ def test_the_estimate_is_unchanged_by_the_rejected_pose() -> None:
     track = steady(rng)
     held, check = mocap_track_step(track, 240 / RATE_HZ, truth(240) + np.array([0.0, 0.0, -1.0]), G)
     assert check.verdict is MocapVerdict.REJECTED and check.reason == "gate"
-    assert check.innovation_m > 0.99 and check.gate_m < 0.005
+    assert check.innovation_m > 0.99 and check.gate_m < 0.012
     assert held.filter is track.filter  # the filter holds its prediction
 
 
@@ -184,3 +187,51 @@ def test_wild_poses_that_disagree_with_each_other_never_reacquire() -> None:
     # (after reinit_after_s without an accepted pose they are candidates of a restart: none agree)
     assert set(verdicts) == {MocapVerdict.REJECTED, MocapVerdict.PENDING}
     assert track.filter.stamp_s == 239 / RATE_HZ
+
+
+@pytest.mark.parametrize("psd_m2_s3", [0.5, 2.0])
+def test_a_touchdown_at_land_speed_is_accepted_whatever_the_filters_smoothing(psd_m2_s3: float) -> None:
+    # Given a filter (smoothing psd_m2_s3) tracking a vehicle descending at PX4's land speed, 0.7 m/s
+    params = dataclasses.replace(G, acceleration_psd_m2_s3=psd_m2_s3)
+    rng = np.random.default_rng(9)
+    v_land = np.array([0.0, 0.0, -0.7])
+    track = mocap_track_init()
+    verdicts: list[MocapVerdict] = []
+    for k in range(240):
+        track, check = mocap_track_step(
+            track, k / RATE_HZ, P0 + v_land * k / RATE_HZ + rng.normal(0, 2e-4, 3), params
+        )
+        verdicts.append(check.verdict)
+    ground = P0 + v_land * 239 / RATE_HZ
+    # When the ground stops it between two poses and it rests there
+    checks = []
+    for k in range(240, 300):
+        track, check = mocap_track_step(track, k / RATE_HZ, ground + rng.normal(0, 2e-4, 3), params)
+        checks.append(check)
+    # Then every pose is applied (the stop is real motion, not a bad frame) and the estimate is at rest
+    assert set(verdicts[6:]) == {MocapVerdict.ACCEPTED}
+    assert [c.verdict for c in checks] == [MocapVerdict.ACCEPTED] * len(checks), checks[0]
+    assert checks[0].innovation_m > 0.005  # (the stop is larger than the noise-only spread, ~2.5 mm)
+    p, v = mocap_filter_predict(track.filter, 299 / RATE_HZ)
+    np.testing.assert_allclose(p, ground, atol=0.001)
+    assert float(np.linalg.norm(v)) < 0.1
+
+
+def test_the_gate_is_noise_plus_the_motion_allowances() -> None:
+    # Given a steady filter, the pose one frame later is allowed its spread plus dv_max dt + a_max dt^2 / 2
+    rng = np.random.default_rng(10)
+    track = steady(rng)
+    dt = 1 / RATE_HZ
+    _, check = mocap_track_step(track, 240 / RATE_HZ, truth(240), G)
+    f = track.filter
+    spread = (f.p00 + 2 * dt * f.p01 + dt * dt * f.p11 + G.position_noise_m**2) ** 0.5
+    expected = G.gate_sigma * spread + G.max_velocity_step_m_s * dt + 0.5 * G.max_accel_m_s2 * dt * dt
+    assert check.verdict is MocapVerdict.ACCEPTED
+    assert check.gate_m == pytest.approx(expected, rel=1e-12)
+    # and a pose just beyond that is rejected by the gate, one just inside accepted
+    direction = np.array([1.0, 0.0, 0.0])
+    pred = f.p_m + f.v_m_s * dt
+    assert mocap_track_step(track, 240 / RATE_HZ, pred + 1.001 * expected * direction, G)[1].reason == "gate"
+    assert mocap_track_step(track, 240 / RATE_HZ, pred + 0.999 * expected * direction, G)[1].verdict is (
+        MocapVerdict.ACCEPTED
+    )
