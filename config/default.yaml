@@ -35,6 +35,7 @@ uam:
   position_control:                # eq. (8)
     k_p: [4.0, 4.0, 8.0]           # K_P, 1/s^2 (Table II)
     k_d: [3.0, 3.0, 4.8]           # K_D, 1/s (Table II)
+  takeover_brake_accel_m_s2: 1.5   # the take-over's nominal reference starts at the vehicle's velocity and brakes it to zero at this rate [m/s^2] (not the paper's): a vehicle taken over while moving (PX4's Land failsafe at 0.7 m/s down) stops along it (16 cm) instead of being yanked by eq. (8)'s D term toward a reference at rest. ~15 % of m^ g more thrust while braking; a take-over in hover carries only the velocity noise (~0.03 m/s, gone in 20 ms)
   thrust:                          # clamps of eq. (9)
     min_n: 5.0                     # lowest total thrust commanded in flight (never a motor cut)
     max_n: 45.0                    # highest total thrust commanded (DJI S500 with 4 x U3-KV700: ~48 N)

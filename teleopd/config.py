@@ -364,6 +364,7 @@ SCHEMA = Section(
                 "position_control": Section(
                     {"k_p": gain(3, max=_GAIN_MAX, unit="1/s^2"), "k_d": gain(3, max=_GAIN_MAX, unit="1/s")}
                 ),
+                "takeover_brake_accel_m_s2": number(positive=True, max=100.0, unit="m/s^2"),
                 "thrust": Section(
                     {
                         "min_n": number(positive=True, max=10_000.0, unit="N"),

@@ -69,6 +69,7 @@ from teleopd.phase import (
     PhaseInputs,
     PhaseParams,
     PhaseState,
+    bounded_entry_velocity,
     phase_disarm,
     phase_follow_vehicle,
     phase_init,
@@ -112,6 +113,12 @@ class ControlParams:
     """A gap in valid ticks up to this long is bridged by the force observers (one exact step over the
     whole gap); a longer one re-initialises them at the next valid sample, keeping their estimates, and
     restarts the detector's quiet time (config ``observers.gap_reinit_after_s``) [s]."""
+    takeover_brake_accel_m_s2: float = math.inf
+    """The velocity the vehicle has on the take-over tick (bounded by the phase's ``max_entry_speed_m_s``)
+    is carried into the nominal reference and braked to zero at this deceleration [m/s^2] (config
+    ``uam.takeover_brake_accel_m_s2``; not the paper's): a vehicle taken over while moving (PX4's Land
+    failsafe descending at 0.7 m/s) is stopped along a reference that starts at its own velocity instead
+    of by eq. (8)'s D term against a reference at rest. ``inf``: the reference starts at rest."""
 
 
 @fast_frozen_init
@@ -237,7 +244,10 @@ class ControlCore:
     or, when it reports none, hold. On the take-over tick (steering again) the observers are
     re-initialised at the measured velocity keeping their estimates, and the detector restarts from
     the detection observer's force with a zero rate, so the first setpoints continue what the vehicle
-    was doing and the detector arms only after its quiet time under teleopd's control.
+    was doing and the detector arms only after its quiet time under teleopd's control. The nominal
+    reference starts at the vehicle's velocity too and brakes it at ``takeover_brake_accel_m_s2``
+    (``takeover_velocity_m_s``: what is left of it; a recovery or the vehicle leaving teleopd's hands
+    drops it).
 
     Gaps: invalid ticks, and ticks that never ran (``t_s`` further from the previous tick's than
     1.5 ``dt_s``: a stalled daemon), add to the gap the observers bridge or, past
@@ -272,6 +282,8 @@ class ControlCore:
         """Ticks on which eq. (9) could not be evaluated on valid inputs (nothing was sent)."""
         self.takeovers = 0
         """Take-over ticks so far (see the class docstring)."""
+        self._carry: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        """What is left of the take-over velocity in the nominal reference [m/s, W]."""
         self.observer_reinits = 0
         """Re-initialisations of the observers after a gap longer than ``observer_gap_reinit_after_s``."""
         self._last_t_s: float | None = None
@@ -331,6 +343,27 @@ class ControlCore:
         if math.isfinite(thrust_n):
             self._thrust_n = float(thrust_n)
 
+    @property
+    def takeover_velocity_m_s(self) -> FloatArray:
+        """The take-over velocity still carried by the nominal reference [m/s, W] (class docstring)."""
+        return np.array(self._carry)
+
+    def _brake_carry(self, dt_s: float) -> tuple[float, float, float]:
+        """The carried take-over velocity for this tick, then reduced in norm by the braking deceleration
+        over ``dt_s`` (direction kept) for the next one."""
+        carry = self._carry
+        c0, c1, c2 = carry
+        speed = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        if speed == 0.0:
+            return carry
+        left = speed - self.params.takeover_brake_accel_m_s2 * dt_s
+        if left > 0.0:
+            k = left / speed
+            self._carry = (c0 * k, c1 * k, c2 * k)
+        else:
+            self._carry = (0.0, 0.0, 0.0)
+        return carry
+
     def follow_vehicle(self, p_m: FloatArray, yaw_rad: float) -> None:
         """Put the nominal reference p_c,d and yaw_d on the vehicle (measured position [m, W], yaw [rad]),
         ending a recovery in progress (:func:`teleopd.phase.phase_follow_vehicle`); a non-finite input
@@ -350,6 +383,7 @@ class ControlCore:
         vehicle is (a recovery in progress ends: its p_e was measured on the old estimate)."""
         self._gap_s = math.inf
         self._phase = phase_disarm(self._phase)
+        self._carry = (0.0, 0.0, 0.0)
         self.follow_vehicle(p_m, yaw_rad)
 
     def set_mode(self, mode: Mode) -> None:
@@ -420,6 +454,9 @@ class ControlCore:
                 self._observe(v_l, flown_n if flown_n is not None else self._thrust_n, roll, pitch, yaw, dt_s)
                 self._reinit_observers(v_l)
                 self.takeovers += 1
+                if math.isfinite(p.takeover_brake_accel_m_s2):
+                    c0, c1, c2 = float_list(bounded_entry_velocity(x.v_m_s, p.phase.max_entry_speed_m_s))
+                    self._carry = (c0, c1, c2)
                 det = self._detector.update_floats(*self._f_d_t, dt_s)
             elif steering or flown_n is not None:
                 # Steered: the thrust teleopd commanded. Not steered: the thrust the autopilot flies.
@@ -435,6 +472,7 @@ class ControlCore:
                 det = self._detector.update_floats(math.nan, math.nan, math.nan, dt_s)
             if not steering:
                 self._phase = phase_disarm(self._phase)
+                self._carry = (0.0, 0.0, 0.0)
         else:
             yaw = self._yaw_d
             self._gap_s += dt_s
@@ -445,7 +483,11 @@ class ControlCore:
             vb0, vb1, vb2 = teleop_velocity_body_floats(float_list(x.p_h_m), p.teleop)
         else:
             vb0 = vb1 = vb2 = 0.0
-        v_d_nom = np.array(body_to_world_velocity_floats(vb0, vb1, vb2, yaw))
+        w0, w1, w2 = body_to_world_velocity_floats(vb0, vb1, vb2, yaw)
+        if valid and steering and self._phase.phase is Phase.NOMINAL:
+            c0, c1, c2 = self._brake_carry(dt_s)
+            w0, w1, w2 = w0 + c0, w1 + c1, w2 + c2
+        v_d_nom = np.array([w0, w1, w2])
         # Yaw command, rate limited.
         if steering and math.isfinite(x.yaw_cmd_rad):
             err = wrap_angle_rad(x.yaw_cmd_rad - self._yaw_d)
@@ -469,6 +511,7 @@ class ControlCore:
         )
         if valid and steering:
             if ph.entered_recovery:
+                self._carry = (0.0, 0.0, 0.0)
                 self._compensate_at_detection(v_l)
             elif ph.phase is Phase.NOMINAL:
                 self._update_bias(x.haptic_gripper_rad if x.haptic_valid else math.nan, dt_s)

@@ -213,6 +213,7 @@ def build_params(raw: RawConfig) -> RuntimeParams:
         rebase_average_s=v["recovery"]["rebase_average_s"],
         rebase_grip_open_fraction=v["recovery"]["rebase_grip_open_fraction"],
         observer_gap_reinit_after_s=v["observers"]["gap_reinit_after_s"],
+        takeover_brake_accel_m_s2=uam["takeover_brake_accel_m_s2"],
     )
     haptic = HapticParams(
         admittance=AdmittanceParams(

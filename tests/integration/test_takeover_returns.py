@@ -83,10 +83,11 @@ def test_a_return_to_offboard_after_the_position_failsafe_is_bumpless(
 def test_a_return_to_offboard_from_the_land_failsafe_stops_the_descent_without_a_detection(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # Without an RC link PX4 lands (0.7 m/s down) until the setpoints come back. Stopping that descent is
-    # not bumpless by issue 12's figures (5 cm of travel needs ~5 m/s^2; measured: thrust 56 % over m^ g,
-    # 20 cm of altitude lost over 2 s): teleopd stops it with eq. (8) on a reference put on the vehicle,
-    # and the take-over still causes no detection and no recovery.
+    # Without an RC link PX4 lands (0.7 m/s down) until the setpoints come back. Stopping that descent
+    # cannot meet issue 12's figures together (5 cm of travel needs ~5 m/s^2, i.e. thrust ~50 % over m^ g):
+    # teleopd's reference starts at the vehicle's velocity and brakes it at uam.takeover_brake_accel_m_s2
+    # (1.5 m/s^2). Measured: thrust at most 31 % over m^ g over 1 s, 24 cm of altitude over 2 s (with the
+    # reference at rest, as before: 56 %, 20 cm). The take-over still causes no detection and no recovery.
     lose_mocap(monkeypatch)
     run = fly(tmp_path, [f"console.actions={START}]"])
     modes = [m["mode"] for m in run.messages["/autopilot/status"]]
@@ -96,5 +97,6 @@ def test_a_return_to_offboard_from_the_land_failsafe_stops_the_descent_without_a
     assert len(times) == 2
     deviation, change = takeover_figures(run, times[1])
     assert deviation is not None and change is not None and change < 0.3
+    assert deviation < 0.4  # (0.56 without the braking reference)
     assert compute_report(run).detections_before_release == 0
     assert all(m["phase"] == "nominal" for m in run.messages["/phase"] if m["t"] < times[1] + 2.0)

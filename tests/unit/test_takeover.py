@@ -260,3 +260,54 @@ def test_nothing_is_sent_when_eq_9_cannot_be_evaluated(params: RuntimeParams) ->
     # then no setpoint goes out (it used to be a level 5 N setpoint) and the tick is counted
     assert not out.send_setpoint
     assert core.invalid_extractions == 1
+
+
+def test_a_take_over_of_a_descending_vehicle_starts_the_reference_at_its_velocity_and_brakes_it(
+    params: RuntimeParams,
+) -> None:
+    # Given PX4's Land failsafe descending at 0.7 m/s, flown by the autopilot (teleopd not steering)
+    core = ControlCore(params.control, np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0, DT)
+    v = np.array([0.0, 0.0, -0.7])
+    hover = normalized_thrust(TRUE_MASS_KG * G, params.control.thrust_model)
+    t, p = 0.0, np.array([0.0, 0.0, 1.0])
+    for _ in range(250):
+        core.step(inputs(t, p.copy(), v, steering=False, thrust_flown_normalized=hover), DT)
+        p, t = p + v * DT, t + DT
+    brake = params.control.takeover_brake_accel_m_s2
+    # When teleopd takes over while it descends
+    first = core.step(inputs(t, p.copy(), v, steering=True), DT)
+    # Then the first reference moves with the vehicle (no D-term yank toward a reference at rest) ...
+    assert first.took_over
+    np.testing.assert_allclose(first.v_d_m_s, v, atol=1e-12)
+    np.testing.assert_allclose(first.p_d_m, p, atol=1e-12)  # (followed last tick, integrated since)
+    # ... and its velocity falls by the braking deceleration per tick to rest, then stays there
+    speeds = []
+    for _ in range(round(1.0 / DT)):
+        p, t = p + v * DT, t + DT
+        speeds.append(-core.step(inputs(t, p.copy(), v, steering=True), DT).v_d_m_s[2])
+    np.testing.assert_allclose(np.diff(speeds)[:50], -brake * DT, rtol=1e-9)
+    stop = 0.7 / brake
+    assert speeds[round(stop / DT) + 1 :] == [0.0] * len(speeds[round(stop / DT) + 1 :])
+    assert np.all(core.takeover_velocity_m_s == 0.0)
+
+
+def test_the_carried_take_over_velocity_is_dropped_when_the_vehicle_leaves_teleopds_hands(
+    params: RuntimeParams,
+) -> None:
+    core = ControlCore(params.control, np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0, DT)
+    v = np.array([0.3, 0.0, 0.0])
+    p = np.array([0.0, 0.0, 1.0])
+    core.step(inputs(0.0, p, v, steering=False), DT)
+    core.step(inputs(DT, p, v, steering=True), DT)
+    assert core.takeover_velocity_m_s[0] > 0.29
+    # a pilot switching away while it is still braking leaves nothing for the next take-over to inherit
+    out = core.step(inputs(2 * DT, p, np.zeros(3), steering=False), DT)
+    assert np.all(core.takeover_velocity_m_s == 0.0)
+    again = core.step(inputs(3 * DT, p, np.zeros(3), steering=True), DT)
+    assert again.took_over and np.all(again.v_d_m_s == 0.0) and out.v_d_m_s is not None
+    # and with the braking off (inf) a take-over starts the reference at rest, as before
+    off = ControlCore(
+        dataclasses.replace(params.control, takeover_brake_accel_m_s2=math.inf), p, np.zeros(3), 0.0, DT
+    )
+    off.step(inputs(0.0, p, v, steering=False), DT)
+    assert np.all(off.step(inputs(DT, p, v, steering=True), DT).v_d_m_s == 0.0)
