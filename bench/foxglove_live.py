@@ -16,7 +16,8 @@ subprotocol, so their work is not on the daemon's interpreter (they still share 
 Per case: the haptic and control tasks' rate over the whole run, wake-up lateness p50/p99/max over every
 tick (the scheduler's window is made large enough), overruns, the longest gap between two ticks; the
 daemon process's CPU time (user + system, all its threads: the loops, the recorder's drain thread, the
-live view's drain thread and the SDK's server threads; the recorder's writer process is not counted),
+live view's drain thread; the recorder's writer process and the live view's server process, which runs
+the SDK, are not counted),
 also per haptic tick, which depends less on what other jobs take from the shared cores than the rates do;
 the live view's messages sent and dropped (teleopd's queue) and the client's sessions, frames received
 and CPU time. Figures
@@ -176,8 +177,8 @@ asyncio.run(main(int(sys.argv[1])))
 
 def per_message_costs(n: int = 2000, repeats: int = 5) -> dict[str, float]:
     """Best-of-``repeats`` cost per message [us] on this thread of: ``offer_nowait`` of a topic no client
-    subscribed to, ``offer_nowait`` of a subscribed one, and the drain thread's work (encode + hand to the
-    SDK, no rate cap) with one client reading in a process of its own."""
+    subscribed to, ``offer_nowait`` of a subscribed one, and the drain thread's work (encode a batch + write
+    it to the server process's pipe, no rate cap) with one client reading in a process of its own."""
     import numpy as np
 
     from teleopd.record.live import FoxgloveLive
@@ -201,6 +202,7 @@ def per_message_costs(n: int = 2000, repeats: int = 5) -> dict[str, float]:
             best["idle"] = min(best["idle"], (time.perf_counter() - t0) / n)
         reader = subprocess.Popen([sys.executable, "-c", READER_SCRIPT, str(live.port)])
         for _ in range(200):
+            live.drain()  # (reads the server process's reports)
             if live.statistics().clients == 1:
                 break
             time.sleep(0.05)
@@ -209,7 +211,7 @@ def per_message_costs(n: int = 2000, repeats: int = 5) -> dict[str, float]:
             for i in range(n):
                 live.offer_nowait("/force/estimate", float(i), message)
             best["subscribed"] = min(best["subscribed"], (time.perf_counter() - t0) / n)
-            c0 = time.thread_time()  # CPU time: the drain yields the GIL (and so the CPU) every few messages
+            c0 = time.thread_time()  # CPU time on this thread (the server process's is its own)
             sent = live.drain(max_batch=n)
             best["drain"] = min(best["drain"], (time.thread_time() - c0) / max(1, sent))
             time.sleep(0.2)  # let the client read them
@@ -401,7 +403,7 @@ def main() -> None:
         print(
             f"per message (best of 5 x 2000, /force/estimate): offer_nowait {costs['idle']:.2f} us with no "
             f"subscriber, {costs['subscribed']:.2f} us subscribed (the loop's cost); the drain thread's "
-            f"encode + Channel.log {costs['drain']:.1f} us CPU (off the loop)"
+            f"batch encode + pipe write {costs['drain']:.1f} us CPU (off the loop)"
         )
         figure(
             "live view: offer per message, subscribed (the loop's cost)", round(costs["subscribed"], 2), "us"

@@ -2,49 +2,53 @@
 
 A second sink beside the MCAP recorder (design.md "Where new parts go"): the daemon offers each message to
 both through one :class:`RecorderTee`. The messages are the recorder's, encoded by the recorder's encoder
-(:func:`teleopd.record.writer.encode_message`: the same JSON bytes as in the MCAP, ``t`` first, NaN as
-``null``), on channels with the recorder's topic names, schema names and JSON Schemas
-(:mod:`teleopd.record.topics`). The server is Foxglove's own SDK (``foxglove-sdk``), which runs it on its
-own (Rust) threads and speaks the ``foxglove.sdk.v1`` WebSocket subprotocol.
+(the same JSON bytes as in the MCAP, ``t`` first, NaN as ``null``), on channels with the recorder's topic
+names, schema names and JSON Schemas (:mod:`teleopd.record.topics`). The server is Foxglove's own SDK
+(``foxglove-sdk``), which speaks the ``foxglove.sdk.v1`` WebSocket subprotocol, run in a process of its own
+(:mod:`teleopd.record._live_process`): the SDK's threads call into Python (its subscription listener, its
+log records, every ``Channel.log``), and in the daemon's process each call took the GIL from the loops
+(bench/foxglove_live.py measured the haptic loop's lateness p99 x1.3-1.9 with one client served in process).
 
 Never blocking the loops: :meth:`FoxgloveLive.offer_nowait` only appends a reference to a bounded deque
 (refused and counted when full) and returns at once for a topic that no client subscribed to.
 ``service.foxglove.max_rate_hz`` caps the messages a topic sends a second (decided in the offer, before
-anything is queued). A drain thread, every ``_DRAIN_PERIOD_S``, encodes what is queued and hands it to the
-SDK (``Channel.log``; about 8 us of CPU a message for both, measured by bench/foxglove_live.py; a call into
-the SDK can take milliseconds when its threads contend for the GIL or its locks, which is why the loops
-never make one), releasing the GIL every ``_YIELD_EVERY`` messages. The SDK queues each client's messages
-(``message_backlog_size``, ``_CLIENT_BACKLOG``): a client too slow to read them loses the oldest ones
-inside the SDK (it logs "outbox ... full" once in a while; the SDK has no counter of those, so teleopd
-cannot count them), and a client whose control queue fills is disconnected.
-``dropped`` counts what teleopd itself refused or could not encode.
-
-The SDK's Rust log records go through Python's ``logging`` (taking the GIL on the SDK's threads): the SDK's
-log level is set to WARNING at start so that a client's connect, subscribe and clean disconnect log
-nothing (a dropped connection logs one ERROR line, "Error receiving from client ...").
+anything is queued). A drain thread, every ``_DRAIN_PERIOD_S``, encodes what is queued for subscribed
+topics in one orjson call (the recorder's batch encoder; a batch orjson refuses is encoded message by
+message so that only the bad message is dropped) and writes it to the server process's pipe without
+blocking (what the pipe cannot take waits, in order, for the next drain; a batch behind more than
+``_MAX_PENDING_BYTES`` is dropped and counted). The same thread reads the server's reports of who
+subscribed to what. The SDK queues each client's messages (``message_backlog_size``, ``_CLIENT_BACKLOG``):
+a client too slow to read them loses the oldest ones inside the SDK (the SDK has no counter of those, so
+teleopd cannot count them), and a client whose control queue fills is disconnected. ``dropped`` counts
+what teleopd itself refused or could not encode or send.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import math
+import os
+import select
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, cast
+from pathlib import Path
+from typing import Any
 
 import structlog
 
 from teleopd.errors import TeleopdError
 from teleopd.ports import Recorder
+from teleopd.record import _live_process
+from teleopd.record._live_process import BATCH, FAILED, FINISH, SERVING, START, STATE
+from teleopd.record._writer_process import Declaration, Record, frame_bytes, take_frames
 from teleopd.record.topics import TOPIC_SCHEMAS, schema_for, schema_name
-from teleopd.record.writer import encode_message
-
-if TYPE_CHECKING:
-    import foxglove
-    from foxglove.websocket import ChannelView, Client, ServerListener, WebSocketServer
+from teleopd.record.writer import encode_batch, encode_message, enlarge_pipe
 
 __all__ = ["FoxgloveLive", "LiveStatistics", "RecorderTee", "disabled_status"]
 
@@ -71,10 +75,15 @@ _SERVER_NAME = "teleopd"
 _NEVER_THINNED = frozenset({"/events"})
 """Topics the rate cap never thins: rare messages, each of which matters (commands, faults, breaches)."""
 
-_YIELD_EVERY = 8
-"""Messages the drain thread hands over between two releases of the GIL (``time.sleep(0)``): at ~10-20 us
-a message, the loop thread waking meanwhile waits at most ~0.2 ms for the GIL instead of the interpreter's
-5 ms switch interval."""
+_START_TIMEOUT_S = 10.0
+"""Longest wait for the server process to bind (it starts in ~0.2 s: Python, orjson, the SDK)."""
+
+_STOP_TIMEOUT_S = 2.0
+"""Longest wait for the server process to exit after FINISH before it is killed."""
+
+_MAX_PENDING_BYTES = 4 << 20
+"""Bytes the pipe may owe the server process (a server that stopped reading): a batch behind more is
+dropped and counted, so the daemon's memory stays bounded."""
 
 
 @dataclass(frozen=True)
@@ -114,39 +123,12 @@ def disabled_status() -> dict[str, Any]:
     return LiveStatistics(False, "", 0, 0, 0, 0, None).as_status()
 
 
-class _Subscriptions:
-    """Which client subscribed to which topic, from the SDK's listener callbacks (on the SDK's thread)."""
-
-    def __init__(self, on_change: Any) -> None:
-        self._lock = threading.Lock()
-        self._pairs: set[tuple[int, str]] = set()
-        self._on_change = on_change
-
-    def on_subscribe(self, client: Client, channel: ChannelView) -> None:
-        with self._lock:
-            self._pairs.add((client.id, channel.topic))
-        self._on_change()
-
-    def on_unsubscribe(self, client: Client, channel: ChannelView) -> None:
-        with self._lock:
-            self._pairs.discard((client.id, channel.topic))
-        self._on_change()
-
-    def topics(self) -> frozenset[str]:
-        with self._lock:
-            return frozenset(topic for _, topic in self._pairs)
-
-    def counts(self) -> tuple[int, int]:
-        """(clients, subscriptions)."""
-        with self._lock:
-            return len({client for client, _ in self._pairs}), len(self._pairs)
-
-
 class FoxgloveLive:
-    """The Foxglove WebSocket server of the live view, fed through a bounded queue by a drain thread.
+    """The live view's Foxglove WebSocket server, in a process of its own, fed through a bounded queue by a
+    drain thread.
 
-    ``start()`` binds ``host:port`` and advertises one channel per topic of
-    :data:`teleopd.record.topics.TOPIC_SCHEMAS` (other topics get theirs when first offered);
+    ``start()`` starts the server process, which binds ``host:port`` and advertises one channel per topic
+    of :data:`teleopd.record.topics.TOPIC_SCHEMAS` (other topics get theirs when first drained);
     ``offer_nowait()`` is for the hot loop; ``close()`` stops the thread and the server (idempotent).
     Implements the :class:`teleopd.ports.Recorder` protocol.
     """
@@ -174,10 +156,10 @@ class FoxgloveLive:
         self._min_interval_s = 1.0 / max_rate_hz
         self._next_s: dict[str, float] = {}
         """Per topic: the daemon time before which a new message is not sent (the rate cap)."""
-        self._lock = threading.Lock()  # the counters and the channel table
+        self._lock = threading.Lock()  # the counters, the subscriptions and the channel table
         self._sent = 0
         self._dropped = 0
-        """Messages the drain thread could not encode (under the lock)."""
+        """Messages the drain thread could not encode or send (under the lock)."""
         self._refused = 0
         """Offers refused with the queue full (written by the offering thread alone: no lock, so an offer
         never waits for the drain thread)."""
@@ -185,10 +167,16 @@ class FoxgloveLive:
         self._serving = False
         self._closed = False
         self._accepting = False
-        self._context: foxglove.Context | None = None
-        self._server: WebSocketServer | None = None
-        self._channels: dict[str, foxglove.Channel] = {}
-        self._subscriptions = _Subscriptions(self._recompute_idle)
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._fd_in = self._fd_out = -1
+        self._pending = b""
+        """Frame bytes the server's pipe has not taken yet (sent first by the next drain)."""
+        self._replies = bytearray()
+        self._declared: set[str] = set()
+        """Topics whose channel the server has been told of."""
+        self._wanted: frozenset[str] = frozenset()
+        """Topics at least one client subscribed to (the server's latest report)."""
+        self._clients = self._subscriptions = 0
         self._idle: frozenset[str] = frozenset()
         """Topics with a channel and no subscriber: offers of these return at once (nothing to do)."""
         self._stop = threading.Event()
@@ -200,42 +188,47 @@ class FoxgloveLive:
         return self._port
 
     def start(self) -> None:
-        """Bind the server and start the drain thread. Not for the hot loop (~10 ms).
+        """Start the server process, wait until it has bound, and start the drain thread. Not for the hot
+        loop (~0.2 s: the server process starts).
 
         Raises TeleopdError naming ``service.foxglove.port`` (and host) when the server cannot be bound (the
         port in use, the address not local); the error is also kept in :meth:`statistics`. The caller
         decides whether that stops the run (the daemon goes on without the live view).
         """
-        if self._server is not None or self._closed:
+        if self._proc is not None or self._closed:
             raise TeleopdError("live view: start() called twice or after close()")
-        import foxglove
-
-        # First call wins (see the module docstring); it runs logging.basicConfig when the root logger has
-        # no handler yet (the CLI configures logging before, so only a bare run_daemon() gets one).
-        foxglove.set_log_level("WARNING")
-        context = foxglove.Context()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-P", str(Path(_live_process.__file__))],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            start_new_session=True,  # no terminal signals: it stops when the daemon says so
+        )
+        assert self._proc.stdin is not None and self._proc.stdout is not None
+        self._fd_in, self._fd_out = self._proc.stdin.fileno(), self._proc.stdout.fileno()
+        enlarge_pipe(self._fd_in)
+        declared = [_declaration(topic) for topic in TOPIC_SCHEMAS]
         try:
-            server = foxglove.start_server(
-                name=_SERVER_NAME,
-                host=self._host,
-                port=self._port,
-                context=context,
-                # (the SDK calls only the callbacks the listener has: these two)
-                server_listener=cast("ServerListener", self._subscriptions),
-                message_backlog_size=_CLIENT_BACKLOG,
+            os.write(
+                self._fd_in,
+                frame_bytes((START, self._host, self._port, _SERVER_NAME, _CLIENT_BACKLOG, declared)),
             )
-        except (RuntimeError, OSError, OverflowError, ValueError) as exc:
+            answer = self._await_answer()
+        except OSError as exc:
+            answer = (FAILED, f"the server process did not start ({exc!r})")
+        if answer[0] != SERVING:
             self._error = (
-                f"service.foxglove.port: cannot serve the live view on {self._host}:{self._port} ({exc}); "
+                f"service.foxglove.port: cannot serve the live view on {self._host}:{self._port} "
+                f"({answer[1]}); "
                 "set service.foxglove.port to a free port (or service.foxglove.host to a local address), "
                 "or service.foxglove.enabled: false; the flight goes on without the live view"
             )
-            raise TeleopdError(self._error) from exc
-        self._context = context
-        self._server = server
-        self._port = server.port
-        for topic in TOPIC_SCHEMAS:
-            self._channel(topic)
+            self._stop_process()
+            raise TeleopdError(self._error)
+        self._port = int(answer[1])
+        os.set_blocking(self._fd_in, False)
+        os.set_blocking(self._fd_out, False)
+        self._declared = set(TOPIC_SCHEMAS)
+        self._recompute_idle()
         self._serving = True
         self._accepting = True
         self._thread = threading.Thread(target=self._run, name="foxglove-live", daemon=True)
@@ -263,9 +256,9 @@ class FoxgloveLive:
             self._refused += 1  # no lock: the loop's thread is the only one that offers
         return False
 
-    def close(self, timeout_s: float = 2.0) -> None:
+    def close(self, timeout_s: float = _STOP_TIMEOUT_S) -> None:
         """Stop the drain thread and the server (the clients see the connection close). Idempotent. Not
-        for the hot loop (joins the thread, up to ``timeout_s``; the SDK's server stops on its own)."""
+        for the hot loop (joins the thread and waits for the server process, up to ``timeout_s`` each)."""
         if self._closed:
             return
         self._closed = True
@@ -273,24 +266,18 @@ class FoxgloveLive:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(max(0.0, timeout_s))
-        server, self._server = self._server, None
         self._serving = False
         self._queue.clear()
-        if server is not None:
-            try:
-                server.stop()
-            except RuntimeError as exc:  # stopping never stops the shutdown
-                _log.warning("foxglove_stop_failed", error=repr(exc))
+        self._stop_process(timeout_s)
 
     def statistics(self) -> LiveStatistics:
         """A snapshot of the counters."""
-        clients, subscriptions = self._subscriptions.counts()
         with self._lock:
             return LiveStatistics(
                 enabled=True,
                 address=f"ws://{self._host}:{self._port}" if self._serving else "",
-                clients=clients if self._serving else 0,
-                subscriptions=subscriptions if self._serving else 0,
+                clients=self._clients if self._serving else 0,
+                subscriptions=self._subscriptions if self._serving else 0,
                 sent=self._sent,
                 dropped=self._dropped + self._refused,
                 error=self._error,
@@ -308,60 +295,173 @@ class FoxgloveLive:
                     self._error = f"live view drain failed: {exc!r}"
 
     def drain(self, max_batch: int = _MAX_BATCH) -> int:
-        """Encode and hand to the server up to ``max_batch`` queued messages; returns how many were sent.
-        Called by the drain thread (tests call it directly)."""
+        """Read the server's reports, then encode and hand to it up to ``max_batch`` queued messages of
+        subscribed topics; returns how many were handed over. Called by the drain thread (tests call it
+        directly)."""
+        self._read_reports()
         queue = self._queue
-        sent = dropped = 0
+        declared: list[Declaration] = []
+        items: list[tuple[str, float, Mapping[str, object]]] = []
+        dropped = 0
         for _ in range(min(len(queue), max_batch)):
             topic, t_s, message = queue.popleft()
-            channel = self._channels.get(topic)
-            if channel is None:
-                channel = self._channel(topic)
-            if topic in self._idle or not channel.has_sinks():
-                continue  # unsubscribed while queued
-            try:
-                if not (isinstance(t_s, float | int) and math.isfinite(t_s) and t_s >= 0.0):
-                    raise ValueError(f"t_s {t_s!r} is not a finite number >= 0")
-                data, _ = encode_message(float(t_s), message, topic)
-            except (TypeError, ValueError) as exc:
+            if topic not in self._declared:
+                declared.append(_declaration(topic))
+                with self._lock:
+                    self._declared.add(topic)
+                self._recompute_idle()
+            if topic not in self._wanted:
+                continue  # nobody subscribed, or unsubscribed while queued
+            if not (isinstance(t_s, float | int) and math.isfinite(t_s) and t_s >= 0.0):
                 dropped += 1
-                _log.warning("foxglove_message_dropped", topic=topic, error=str(exc))
+                _log.warning(
+                    "foxglove_message_dropped", topic=topic, error=f"t_s {t_s!r} is not a finite number >= 0"
+                )
                 continue
-            channel.log(data, log_time=round(t_s * 1e9))
-            sent += 1
-            if sent % _YIELD_EVERY == 0:
-                time.sleep(0)  # let the loop thread have the GIL (see _YIELD_EVERY)
+            items.append((topic, float(t_s), message))
+        sent = 0
+        if items or declared:
+            batch, bad = _encode(items)
+            dropped += bad
+            if self._send((BATCH, declared, batch)):
+                sent = len(items) - bad
+            else:
+                dropped += len(items) - bad
+        elif self._pending:
+            self._send(None)
         if sent or dropped:
             with self._lock:
                 self._sent += sent
                 self._dropped += dropped
         return sent
 
-    def _channel(self, topic: str) -> foxglove.Channel:
-        """The channel of ``topic`` (created on first use: the recorder's schema name and JSON Schema)."""
-        import foxglove
+    def _send(self, frame: object | None) -> bool:
+        """Write ``frame`` (None: nothing new) behind what the pipe owes the server, without blocking; False
+        (``frame`` not queued) when the server is not serving or is owed more than ``_MAX_PENDING_BYTES``."""
+        if not self._serving or self._fd_in < 0:
+            return False
+        if frame is not None and len(self._pending) > _MAX_PENDING_BYTES:
+            frame = None
+            queued = False
+        else:
+            queued = True
+        data = self._pending + frame_bytes(frame) if frame is not None else self._pending
+        try:
+            written = os.write(self._fd_in, data)
+        except BlockingIOError:
+            written = 0
+        except OSError as exc:  # the server stopped reading: it died (its end of reports says so)
+            self._lost(f"live view server stopped reading ({exc!r})")
+            return False
+        self._pending = data[written:]
+        return queued
 
+    def _read_reports(self) -> None:
+        """Apply what the server reported (subscriptions), without waiting."""
+        if self._fd_out < 0 or not self._serving:
+            return
+        while True:
+            try:
+                data = os.read(self._fd_out, 65536)
+            except BlockingIOError:
+                return
+            except OSError as exc:
+                self._lost(f"live view server unreadable ({exc!r})")
+                return
+            if not data:
+                code = None if self._proc is None else self._proc.poll()
+                self._lost(f"live view server process exited (code {code})")
+                return
+            self._replies += data
+            for frame in take_frames(self._replies):
+                if frame[0] == STATE:
+                    _, clients, subscriptions, topics = frame
+                    self._apply_state(clients, subscriptions, topics)
+
+    def _apply_state(self, clients: int, subscriptions: int, topics: Iterable[str]) -> None:
+        """The server's report: ``clients`` subscribed to ``subscriptions`` (client, topic) pairs over
+        ``topics``."""
         with self._lock:
-            channel = self._channels.get(topic)
-            if channel is None:
-                schema = foxglove.Schema(
-                    name=schema_name(topic),
-                    encoding="jsonschema",
-                    data=json.dumps(schema_for(topic), separators=(",", ":")).encode(),
-                )
-                channel = foxglove.Channel(
-                    topic, schema=schema, message_encoding="json", context=self._context
-                )
-                self._channels[topic] = channel
+            self._clients, self._subscriptions = int(clients), int(subscriptions)
+            self._wanted = frozenset(topics)
         self._recompute_idle()
-        return channel
+
+    def _lost(self, why: str) -> None:
+        _log.error("foxglove_server_lost", error=why)
+        with self._lock:
+            self._error = why
+            self._serving = False
+        self._accepting = False
+
+    def _await_answer(self) -> tuple[Any, ...]:
+        """The server's first report (SERVING or FAILED), waiting up to ``_START_TIMEOUT_S``."""
+        deadline = time.monotonic() + _START_TIMEOUT_S
+        while (wait_s := deadline - time.monotonic()) > 0.0:
+            readable, _, _ = select.select([self._fd_out], [], [], wait_s)
+            if not readable:
+                break
+            data = os.read(self._fd_out, 65536)
+            if not data:
+                return (FAILED, "the server process exited at start")
+            self._replies += data
+            frames = take_frames(self._replies)
+            if frames:
+                for later in frames[1:]:
+                    if later[0] == STATE:
+                        self._apply_state(*later[1:])
+                return tuple(frames[0])
+        return (FAILED, f"the server process did not answer within {_START_TIMEOUT_S:g} s")
+
+    def _stop_process(self, timeout_s: float = _STOP_TIMEOUT_S) -> None:
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        assert proc.stdin is not None and proc.stdout is not None
+        with contextlib.suppress(OSError):
+            os.set_blocking(self._fd_in, True)
+            os.write(self._fd_in, self._pending + frame_bytes((FINISH,)))
+        with contextlib.suppress(OSError):
+            proc.stdin.close()
+        try:
+            proc.wait(max(0.0, timeout_s))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(_STOP_TIMEOUT_S)
+        with contextlib.suppress(OSError):
+            proc.stdout.close()
+        self._fd_in = self._fd_out = -1
 
     def _recompute_idle(self) -> None:
-        """Called after every (un)subscription (the SDK's thread) and channel creation (the drain thread):
-        the subscriptions are read under the lock so that the last call always sets the newest state."""
+        """After every report and channel declaration: the declared topics nobody subscribed to."""
         with self._lock:
-            wanted = self._subscriptions.topics()
-            self._idle = frozenset(t for t in self._channels if t not in wanted)
+            self._idle = frozenset(t for t in self._declared if t not in self._wanted)
+
+
+def _declaration(topic: str) -> Declaration:
+    """The channel of ``topic`` for the server: the recorder's schema name and JSON Schema."""
+    return (topic, schema_name(topic), json.dumps(schema_for(topic), separators=(",", ":")).encode())
+
+
+def _encode(items: list[tuple[str, float, Mapping[str, object]]]) -> tuple[bytes | list[Record], int]:
+    """(the batch, messages dropped): one orjson call, or, when orjson refuses a value, message by message
+    with the recorder's encoder, each message it refuses dropped and logged."""
+    if not items:
+        return [], 0
+    batch = encode_batch(items)
+    if batch is not None:
+        return batch, 0
+    records: list[Record] = []
+    bad = 0
+    for topic, t_s, message in items:
+        try:
+            data, _ = encode_message(t_s, message, topic)
+        except (TypeError, ValueError) as exc:
+            bad += 1
+            _log.warning("foxglove_message_dropped", topic=topic, error=str(exc))
+            continue
+        records.append((topic, round(t_s * 1e9), data))
+    return records, bad
 
 
 class RecorderTee:

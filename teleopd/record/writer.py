@@ -255,6 +255,13 @@ def encode_message(t_s: float, message: Mapping[str, object], where: str) -> tup
 _topic_of = itemgetter(0)
 
 
+def encode_batch(items: Sequence[tuple[str, float, Mapping[str, object]]]) -> bytes | None:
+    """The recorder's batch encoder for the other sinks of the same records (the live view): the JSON array
+    ``[[topic, t_s, message], ...]`` in one orjson call, or None when a message needs the per-message
+    encoder (:func:`encode_message`). Every ``t_s`` must be a finite float >= 0. Not for the hot loop."""
+    return _encode_batch(items)
+
+
 def _encode_batch(items: Sequence[_Item]) -> bytes | None:
     """The JSON array ``[[topic, t_s, message], ...]`` of ``items`` in one orjson call, or None when
     orjson refuses a value or the output holds more ``null`` than the messages hold ``None`` (a
@@ -395,7 +402,7 @@ class _ProcessSink:
         self._stdout: IO[bytes] = self._proc.stdout
         # Both used with os.read/os.write only (never through the buffered objects).
         self._fd_in, self._fd_out = self._stdin.fileno(), self._stdout.fileno()
-        _enlarge_pipe(self._fd_in)
+        enlarge_pipe(self._fd_in)
         os.set_blocking(self._fd_in, False)
         os.set_blocking(self._fd_out, False)
         self._pending = memoryview(b"")
@@ -538,7 +545,8 @@ def _unpickle_error(blob: bytes) -> BaseException:
     return error if isinstance(error, BaseException) else RuntimeError(repr(error))
 
 
-def _enlarge_pipe(fd: int) -> None:
+def enlarge_pipe(fd: int) -> None:
+    """Ask for a larger pipe buffer on ``fd`` (Linux; elsewhere, or refused, it stays as it is)."""
     with contextlib.suppress(ImportError, AttributeError, OSError):
         import fcntl
 

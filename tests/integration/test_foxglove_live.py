@@ -251,6 +251,7 @@ def test_a_message_that_cannot_be_encoded_is_dropped_and_counted_and_the_next_on
             subscribe = {"id": 5, "channelId": channels["/phase"]["id"]}
             await ws.send(json.dumps({"op": "subscribe", "subscriptions": [subscribe]}))
             for _ in range(100):  # the SDK reports the subscription on its own thread
+                live.drain()  # (reads the server's reports: drained by the test)
                 if live.statistics().subscriptions == 1:
                     break
                 await asyncio.sleep(0.02)
@@ -301,6 +302,7 @@ def test_a_client_that_stops_reading_loses_messages_in_the_sdk_while_teleopd_han
                 phase = {"id": 1, "channelId": channels["/phase"]["id"]}
                 await ws.send(json.dumps({"op": "subscribe", "subscriptions": [phase]}))
             for _ in range(100):
+                live.drain()  # (reads the server's reports: drained by the test)
                 if live.statistics().subscriptions == 2:
                     break
                 await asyncio.sleep(0.02)
@@ -316,8 +318,16 @@ def test_a_client_that_stops_reading_loses_messages_in_the_sdk_while_teleopd_han
                 for i in range(offered):
                     live.offer_nowait("/phase", i * 1e-3, {"phase": big})
                     if i % 100 == 99:
-                        live.drain()
+                        flush()
+
+            def flush() -> None:
+                """A drain, then drains until the server process took it all (at most 10 s): the server
+                logs to the SDK as fast as the pipe brings it, whatever the stalled client does."""
                 live.drain()
+                deadline = time.monotonic() + 10.0
+                while live._pending and time.monotonic() < deadline:
+                    time.sleep(0.002)
+                    live.drain()
 
             # when 3000 large messages are offered and drained
             await asyncio.wait_for(asyncio.to_thread(push), 60.0)
@@ -336,8 +346,9 @@ def test_a_client_that_stops_reading_loses_messages_in_the_sdk_while_teleopd_han
         stats = live.statistics()
     finally:
         live.close()
-    # then teleopd handed every message to the SDK without refusing one (Channel.log never waited for the
-    # stalled client), the reading client was served, and the stalled one was not disconnected
+    # then teleopd handed every message to the server process without refusing one (its Channel.log never
+    # waited for the stalled client, or the pipe would have backed up into drops), the reading client was
+    # served, and the stalled one was not disconnected
     assert (stats.sent, stats.dropped) == (offered, 0)
     assert seen["received"] > 0
     assert seen["clients"] == 2

@@ -1,15 +1,14 @@
 """The Foxglove live view's queue and counters (teleopd.record.live), its config keys and its start-up rules.
 
 The servers here bind 127.0.0.1 on a port the OS picks (0); no client connects (the integration test
-tests/integration/test_foxglove_live.py does). A subscription is simulated through the listener callbacks
-the SDK calls.
+tests/integration/test_foxglove_live.py does). A subscription is simulated by the report the server
+process sends when a client subscribes.
 """
 
 from __future__ import annotations
 
 import socket
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -24,17 +23,6 @@ NEVER_S = 3600.0
 """A drain period the tests never reach: the queue is drained only by the test calling drain()."""
 
 
-@dataclass
-class _Client:
-    id: int
-
-
-@dataclass
-class _ChannelView:
-    id: int
-    topic: str
-
-
 @pytest.fixture
 def live() -> Iterator[FoxgloveLive]:
     view = FoxgloveLive("127.0.0.1", 0, queue_size=3, drain_period_s=NEVER_S)
@@ -45,12 +33,24 @@ def live() -> Iterator[FoxgloveLive]:
         view.close()
 
 
+_PAIRS: dict[int, set[tuple[int, str]]] = {}
+"""Per live view (by id): the (client, topic) pairs the tests subscribed, as the server would report them."""
+
+
+def _report(view: FoxgloveLive) -> None:
+    pairs = _PAIRS.setdefault(id(view), set())
+    view._apply_state(len({c for c, _ in pairs}), len(pairs), {t for _, t in pairs})
+
+
 def subscribe(view: FoxgloveLive, client: int, topic: str) -> None:
-    view._subscriptions.on_subscribe(_Client(client), _ChannelView(0, topic))  # type: ignore[arg-type]
+    """What the server process reports when ``client`` subscribes to ``topic``."""
+    _PAIRS.setdefault(id(view), set()).add((client, topic))
+    _report(view)
 
 
 def unsubscribe(view: FoxgloveLive, client: int, topic: str) -> None:
-    view._subscriptions.on_unsubscribe(_Client(client), _ChannelView(0, topic))  # type: ignore[arg-type]
+    _PAIRS.setdefault(id(view), set()).discard((client, topic))
+    _report(view)
 
 
 def test_a_topic_nobody_subscribed_to_is_accepted_without_queueing(live: FoxgloveLive) -> None:
@@ -113,21 +113,30 @@ def test_clients_counts_distinct_subscribed_clients(live: FoxgloveLive) -> None:
     assert (live.statistics().clients, live.statistics().subscriptions) == (1, 1)
 
 
-def test_every_recorded_topic_is_advertised_at_start(live: FoxgloveLive) -> None:
-    from teleopd.record.topics import TOPIC_SCHEMAS, schema_name
+def test_every_recorded_topic_is_declared_to_the_server_at_start(live: FoxgloveLive) -> None:
+    from teleopd.record.topics import TOPIC_SCHEMAS
 
-    assert set(live._channels) == set(TOPIC_SCHEMAS)
-    channel = live._channels["/force/estimate"]
-    assert channel.schema_name() == schema_name("/force/estimate") == "teleopd.force.estimate"
-    assert channel.message_encoding == "json"
+    # (the wire's advertise of each, with its schema name, is tests/integration/test_foxglove_live.py's)
+    assert live._declared == set(TOPIC_SCHEMAS)
+    assert live._idle == frozenset(TOPIC_SCHEMAS)  # nobody subscribed yet
+    assert live._proc is not None and live._proc.poll() is None  # the server process serves
+
+
+def test_the_server_process_ends_with_close() -> None:
+    view = FoxgloveLive("127.0.0.1", 0, drain_period_s=NEVER_S)
+    view.start()
+    proc = view._proc
+    assert proc is not None and proc.poll() is None
+    view.close()
+    assert proc.poll() == 0  # it finished cleanly (FINISH), not killed
 
 
 def test_a_topic_outside_the_schema_table_gets_its_channel_when_first_drained(live: FoxgloveLive) -> None:
     # given a topic with no schema of its own: it is queued (it has no channel yet, so it is not idle)
     assert live.offer_nowait("/extra/thing", 1.0, {"x": 1.0})
-    # when drained: its channel is created (the recorder's permissive schema), nothing sent without a client
+    # when drained: its channel is declared (the recorder's permissive schema), nothing sent without a client
     assert live.drain() == 0
-    assert "/extra/thing" in live._channels
+    assert "/extra/thing" in live._declared
     # and from then on it is idle like the others
     live.offer_nowait("/extra/thing", 2.0, {"x": 1.0})
     assert len(live._queue) == 0
