@@ -257,3 +257,25 @@ def test_bad_foxglove_settings_are_errors_naming_the_key(
     assert any(f"service.foxglove.{key}" in p and expected in p for p in info.value.problems), (
         info.value.problems
     )
+
+
+def test_a_server_process_that_dies_is_an_error_in_status_and_the_offers_are_refused() -> None:
+    view = FoxgloveLive("127.0.0.1", 0, drain_period_s=NEVER_S)
+    view.start()
+    try:
+        subscribe(view, 1, "/phase")
+        proc = view._proc
+        assert proc is not None
+        # given a served view, when its server process is killed (the OOM killer, a crash in the SDK)
+        proc.kill()
+        proc.wait(5.0)
+        view.offer_nowait("/phase", 1.0, {"phase": "nominal"})
+        view.drain()  # (a bounded number of drains: the first one reads the end of the reports)
+        # then status says so, nothing is served, and the loop's next offers are refused
+        stats = view.statistics()
+        assert stats.error is not None and "exited" in stats.error
+        assert stats.address == "" and stats.clients == 0
+        assert not view.offer_nowait("/phase", 2.0, {"phase": "nominal"})
+    finally:
+        view.close()
+    assert view.statistics().error is not None
