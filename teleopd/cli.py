@@ -487,7 +487,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep_report(args: argparse.Namespace) -> int:
-    from teleopd.study.report import format_table, load_sweep, write_report
+    from teleopd.study.report import (
+        format_sensitivity_markdown,
+        format_table,
+        load_sweep,
+        sensitivity,
+        write_report,
+    )
 
     sweep = load_sweep(args.dir)
     figures, written, notes = write_report(sweep, args.out if args.out is not None else args.dir)
@@ -495,6 +501,8 @@ def _cmd_sweep_report(args: argparse.Namespace) -> int:
         print(json.dumps(figures, indent=2))
     else:
         print(format_table(figures))
+        print()
+        print(format_sensitivity_markdown(sensitivity(sweep)))
         for note in notes:
             print(f"note: {note}")
         for path in written:

@@ -13,6 +13,13 @@ counted):
   plug never came out (no release within the run: nothing to detect);
 - ``failed``: rows with status ``failed``.
 
+Sensitivity (:func:`sensitivity`, the study's question: what moves the overshoot?): per variant, over its
+ok runs with an overshoot, and for the ratio over its sample-by-sample pairs, against each numeric
+parameter: Spearman's rank correlation rho with its two-sided p-value (scipy), and the slope of a joint
+ordinary least-squares fit ``y = a + sum_k b_k x_k`` over all the parameters, with its standard error
+(residual variance times ``(X^T X)^-1``), and that fit's R^2. Left out (None) with fewer runs than parameters
++ 3, or parameters that the runs cannot tell apart (a constant or collinear column).
+
 Plots: ``overshoot_vs_reaction.png`` (overshoot over the operator's reaction time, each variant, with the
 median of each fifth of the reaction-time range), ``ratio_map.png`` (each non-baseline variant's ratio
 over reaction time x withdrawal force). They need the parameters whose keys end in ``reaction_time_s``
@@ -22,6 +29,7 @@ and ``withdrawal_force_n``; without them that plot is left out (said in the outp
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -154,6 +162,92 @@ def summarize(sweep: Sweep) -> dict[str, Any]:
         entry["failed"] = sum(1 for r in rows if r.get("status") == STATUS_FAILED)
         figures[name] = entry
     return figures
+
+
+def _fit(xs: np.ndarray, y: np.ndarray) -> dict[str, Any] | None:
+    """``{n, r2, columns}``: per column of ``xs``, Spearman's rho (and p) of ``y`` against it and its slope
+    in the joint OLS fit (with its standard error); the fit's R^2. None with too few rows to fit, or a
+    column constant over them or collinear with others."""
+    from scipy.stats import spearmanr
+
+    n, k = xs.shape
+    if n < k + 3:
+        return None
+    design = np.column_stack([np.ones(n), xs])
+    coef, _, rank, _ = np.linalg.lstsq(design, y, rcond=None)
+    if rank < k + 1:  # a parameter constant or collinear over these runs: no slope to tell
+        return None
+    residual = y - design @ coef
+    dof = n - (k + 1)
+    sigma2 = float(residual @ residual) / dof
+    cov = sigma2 * np.linalg.inv(design.T @ design)
+    total = float(((y - y.mean()) ** 2).sum())
+    columns = []
+    for j in range(k):
+        rho, pvalue = spearmanr(xs[:, j], y)
+        columns.append(
+            {
+                "rho": float(rho),
+                "p": float(pvalue),
+                "slope": float(coef[j + 1]),
+                "slope_se": float(math.sqrt(max(0.0, cov[j + 1, j + 1]))),
+            }
+        )
+    r2 = 1.0 - float(residual @ residual) / total if total > 0 else None
+    return {"n": n, "r2": r2, "columns": columns}
+
+
+def sensitivity(sweep: Sweep) -> dict[str, Any]:
+    """Per variant: ``{"overshoot_m": fit, "ratio_to_baseline": fit}`` (module docstring); each fit maps
+    every numeric parameter key to ``{rho, p, slope, slope_se}`` and has ``n`` and ``r2``, or is None."""
+    keys = [str(k) for k in sweep.spec.get("parameters", {})]
+
+    def numeric(row: Mapping[str, Any]) -> list[float] | None:
+        values = [_number(row.get(k)) for k in keys]
+        return None if any(v is None for v in values) else [float(v) for v in values if v is not None]
+
+    def fit(points: list[tuple[list[float], float]]) -> dict[str, Any] | None:
+        if not keys or not points:
+            return None
+        raw = _fit(np.array([p for p, _ in points]), np.array([y for _, y in points]))
+        if raw is None:
+            return None
+        return {"n": raw["n"], "r2": raw["r2"], **dict(zip(keys, raw["columns"], strict=True))}
+
+    out: dict[str, Any] = {}
+    for name in sweep.variants:
+        overshoots = [
+            (x, y)
+            for r in sweep.rows
+            if r["variant"] == name and r.get("status") == STATUS_OK
+            if (y := _number(r.get("overshoot_m"))) is not None and (x := numeric(r)) is not None
+        ]
+        entry: dict[str, Any] = {"overshoot_m": fit(overshoots)}
+        if name != sweep.baseline and sweep.baseline is not None:
+            entry["ratio_to_baseline"] = fit([(x, q) for r, q in ratios(sweep, name) if (x := numeric(r))])
+        out[name] = entry
+    return out
+
+
+def format_sensitivity_markdown(fits: Mapping[str, Any]) -> str:
+    """The sensitivity as a Markdown table: one row per variant, figure and parameter."""
+    lines = [
+        "| variant | figure | parameter | Spearman rho (p) | slope +- s.e. (joint fit) | fit R^2 (n) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, entry in fits.items():
+        for figure, fit in entry.items():
+            if fit is None:
+                continue
+            for key, value in fit.items():
+                if key in ("n", "r2"):
+                    continue
+                r2 = "n/a" if fit["r2"] is None else f"{fit['r2']:.2f}"
+                lines.append(
+                    f"| {name} | {figure} | {key} | {value['rho']:+.2f} ({value['p']:.2g}) "
+                    f"| {value['slope']:+.4g} +- {value['slope_se']:.2g} | {r2} ({fit['n']}) |"
+                )
+    return "\n".join(lines)
 
 
 _TABLE_ROWS: tuple[tuple[str, str], ...] = (
@@ -309,8 +403,8 @@ def plot_ratio_map(sweep: Sweep, path: Path) -> Path | None:
 
 
 def write_report(sweep: Sweep, out_dir: Path) -> tuple[dict[str, Any], list[Path], list[str]]:
-    """Write ``summary.md`` and the PNGs into ``out_dir``: (the figures, the files written, notes on
-    what was left out)."""
+    """Write ``summary.md``, ``sensitivity.json`` and the PNGs into ``out_dir``: (the figures, the files
+    written, notes on what was left out)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = summarize(sweep)
     written: list[Path] = []
@@ -335,6 +429,10 @@ def write_report(sweep: Sweep, out_dir: Path) -> tuple[dict[str, Any], list[Path
             written.append(path)
             images.append(f"![{name}]({name})")
     failed = sum(1 for r in sweep.rows if r.get("status") == STATUS_FAILED)
+    fits = sensitivity(sweep)
+    fits_path = out_dir / "sensitivity.json"
+    fits_path.write_text(json.dumps(fits, indent=2) + "\n", encoding="utf-8")
+    written.append(fits_path)
     md = [
         f"# Sweep {sweep.path.name}",
         "",
@@ -342,6 +440,10 @@ def write_report(sweep: Sweep, out_dir: Path) -> tuple[dict[str, Any], list[Path
         f"baseline: {sweep.baseline or 'none'}.",
         "",
         format_markdown(figures),
+        "",
+        "What moves each figure (Spearman's rho against each parameter; slopes of one joint linear fit):",
+        "",
+        format_sensitivity_markdown(fits),
         "",
         *images,
         *(f"_{n}_" for n in notes),

@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from teleopd.cli import main
-from teleopd.study.report import load_sweep, summarize
+from teleopd.study.report import load_sweep, sensitivity, summarize
 from teleopd.study.results import METRICS, write_rows
 
 R, F = "sim.operator.reaction_time_s", "sim.plug.withdrawal_force_n"
@@ -96,3 +96,40 @@ def test_the_cli_prints_the_table_and_writes_summary_md_and_both_plots(
     for name in ("summary.md", "overshoot_vs_reaction.png", "ratio_map.png"):
         assert (out / name).stat().st_size > 0
     assert "![ratio_map.png](ratio_map.png)" in (out / "summary.md").read_text()
+
+
+def test_the_sensitivity_finds_what_moves_the_overshoot_and_what_does_not(tmp_path: Path) -> None:
+    # given 60 samples whose baseline overshoot grows 0.05 m per newton of withdrawal force and does not
+    # depend on the reaction time (plus noise), and a variant at half the baseline's overshoot plus 0.1 R
+    rng = np.random.default_rng(0)
+    spec = {
+        "variants": {"baseline": {"mode": "baseline", "set": {}}, "mine": {"mode": "proposed", "set": {}}},
+        "parameters": {R: {"range": [0.15, 0.6]}, F: {"range": [5.0, 25.0]}},
+    }
+    (tmp_path / "spec.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
+    rows = []
+    for i in range(60):
+        reaction, force = rng.uniform(0.15, 0.6), rng.uniform(5.0, 25.0)
+        base = 0.05 * force + rng.normal(0.0, 0.02)
+        for variant, overshoot in (("baseline", base), ("mine", 0.5 * base + 0.1 * reaction)):
+            rows.append(row(i, variant, overshoot, **{R: reaction, F: force}))
+    write_rows(tmp_path / "results.csv", HEADER, rows)
+    fits = sensitivity(load_sweep(tmp_path))
+    base_fit = fits["baseline"]["overshoot_m"]
+    # then the force is found with its slope, the reaction time is not
+    assert base_fit["n"] == 60 and base_fit["r2"] > 0.95
+    assert base_fit[F]["rho"] > 0.95 and base_fit[F]["p"] < 1e-10
+    assert abs(base_fit[F]["slope"] - 0.05) < 3 * base_fit[F]["slope_se"]
+    assert abs(base_fit[R]["slope"]) < 3 * base_fit[R]["slope_se"] and base_fit[R]["p"] > 0.01
+    # and the ratio's dependence on the reaction time is seen where the variant put one
+    ratio_fit = fits["mine"]["ratio_to_baseline"]
+    assert ratio_fit is not None and ratio_fit[F]["rho"] < 0 and ratio_fit[R]["rho"] > 0
+    assert "ratio_to_baseline" not in fits["baseline"]
+
+
+def test_the_sensitivity_is_left_out_with_too_few_runs_or_parameters_that_cannot_be_told_apart(
+    sweep_dir: Path,
+) -> None:
+    fits = sensitivity(load_sweep(sweep_dir))
+    assert fits["mine"]["overshoot_m"] is None  # 3 ok runs with an overshoot: too few for 2 parameters
+    assert fits["baseline"]["overshoot_m"] is None  # 5 runs, but R and F rise together (collinear)
