@@ -95,18 +95,28 @@ def test_the_reference_follows_the_vehicle_until_offboard_then_holds_where_it_be
     gap = max(abs(r["p_d_m"][2] - s["p_m"][2]) for s, r in before)
     assert gap < 0.01, gap
     assert before[-1][1]["p_d_m"][2] > 0.1 + 0.8 * CLIMB_M_S * (T_OFFBOARD_S - 0.1), "it climbed with it"
-    # when the operator has OFFBOARD, then the reference no longer follows: it holds where OFFBOARD began
+    # when the operator has OFFBOARD, then the reference no longer follows: it starts at the vehicle's climb
+    # and brakes it to rest at uam.takeover_brake_accel_m_s2 (CLIMB_M_S^2 / 2a higher: 1.3 cm), then holds
     # (the operator commands nothing) while this autopilot, which obeys nobody, keeps climbing (over
     # 0.4 s: later the position error this makes reads as an external force and the detector fires)
+    brake = params_brake_accel_m_s2()
     window = (T_OFFBOARD_S + 0.05, T_OFFBOARD_S + 0.45)
     phases = {m["phase"] for m in rec.messages["/phase"] if window[0] <= m["t"] <= window[1]}
     assert phases == {"nominal"}
-    after = [r["p_d_m"][2] for r in refs if window[0] <= r["t"] <= window[1]]
     at_switch = next(s["p_m"][2] for s in states if s["t"] >= T_OFFBOARD_S)
-    assert max(after) - min(after) < 1e-9
-    assert abs(after[0] - at_switch) < 0.02
-    climbed = next(s["p_m"][2] for s in states if s["t"] >= window[1]) - after[-1]
-    assert climbed > 0.5 * CLIMB_M_S * (window[1] - T_OFFBOARD_S)
+    stopped_s = T_OFFBOARD_S + CLIMB_M_S / brake + 0.02
+    braking = [r["p_d_m"][2] for r in refs if T_OFFBOARD_S <= r["t"] <= stopped_s]
+    held = [r["p_d_m"][2] for r in refs if stopped_s <= r["t"] <= window[1]]
+    assert all(b <= a for a, b in zip(braking[1:], braking, strict=False)), "it rises while it brakes"
+    assert max(held) - min(held) < 1e-9
+    assert abs(braking[0] - at_switch) < 0.02
+    assert held[0] - braking[0] <= CLIMB_M_S**2 / (2 * brake) + 0.002
+    climbed = next(s["p_m"][2] for s in states if s["t"] >= window[1]) - held[-1]
+    assert climbed > 0.5 * CLIMB_M_S * (window[1] - T_OFFBOARD_S) - CLIMB_M_S**2 / (2 * brake)
+
+
+def params_brake_accel_m_s2() -> float:
+    return float(load_params([], []).control.takeover_brake_accel_m_s2)
 
 
 def test_a_flight_teleopd_did_not_steer_replays_identically() -> None:
