@@ -6,7 +6,7 @@
 # sim.plug.withdrawal_force_n, sim.uam.mass_kg, recovery.force_compensation); the mass is a range here
 # (2.7 kg +-10 %) instead of three values.
 scenario: plug_pull
-duration_s: 25                   # the bench starts in the air: release ~13-20 s (5-18 N), + T_e = 5 s of recovery
+duration_s: 25                   # the bench starts in the air: releases at ~13-25 s (5-19.8 N; above, the simulated pull never releases), + T_e = 5 s of recovery (cut for releases after 20 s: docs/study.md)
 set:                             # common to every run: the bench start in the air under teleopd
   sim.autopilot.start: air_offboard
   console.actions: []
