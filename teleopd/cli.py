@@ -491,18 +491,17 @@ def _cmd_sweep_report(args: argparse.Namespace) -> int:
         format_sensitivity_markdown,
         format_table,
         load_sweep,
-        sensitivity,
         write_report,
     )
 
     sweep = load_sweep(args.dir)
-    figures, written, notes = write_report(sweep, args.out if args.out is not None else args.dir)
+    figures, fits, written, notes = write_report(sweep, args.out if args.out is not None else args.dir)
     if args.json:
         print(json.dumps(figures, indent=2))
     else:
         print(format_table(figures))
         print()
-        print(format_sensitivity_markdown(sensitivity(sweep)))
+        print(format_sensitivity_markdown(fits))
         for note in notes:
             print(f"note: {note}")
         for path in written:

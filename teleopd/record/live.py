@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import json
 import math
 import os
 import select
@@ -47,8 +46,8 @@ from teleopd.ports import Recorder
 from teleopd.record import _live_process
 from teleopd.record._live_process import BATCH, FAILED, FINISH, SERVING, START, STATE
 from teleopd.record._writer_process import Declaration, Record, frame_bytes, take_frames
-from teleopd.record.topics import TOPIC_SCHEMAS, schema_for, schema_name
-from teleopd.record.writer import encode_batch, encode_message, enlarge_pipe
+from teleopd.record.topics import TOPIC_SCHEMAS
+from teleopd.record.writer import declaration, encode_batch, encode_message, enlarge_pipe
 
 __all__ = ["FoxgloveLive", "LiveStatistics", "RecorderTee", "disabled_status"]
 
@@ -206,7 +205,7 @@ class FoxgloveLive:
         assert self._proc.stdin is not None and self._proc.stdout is not None
         self._fd_in, self._fd_out = self._proc.stdin.fileno(), self._proc.stdout.fileno()
         enlarge_pipe(self._fd_in)
-        declared = [_declaration(topic) for topic in TOPIC_SCHEMAS]
+        declared = [declaration(topic) for topic in TOPIC_SCHEMAS]
         try:
             os.write(
                 self._fd_in,
@@ -306,7 +305,7 @@ class FoxgloveLive:
         for _ in range(min(len(queue), max_batch)):
             topic, t_s, message = queue.popleft()
             if topic not in self._declared:
-                declared.append(_declaration(topic))
+                declared.append(declaration(topic))
                 with self._lock:
                     self._declared.add(topic)
                 self._recompute_idle()
@@ -436,11 +435,6 @@ class FoxgloveLive:
         """After every report and channel declaration: the declared topics nobody subscribed to."""
         with self._lock:
             self._idle = frozenset(t for t in self._declared if t not in self._wanted)
-
-
-def _declaration(topic: str) -> Declaration:
-    """The channel of ``topic`` for the server: the recorder's schema name and JSON Schema."""
-    return (topic, schema_name(topic), json.dumps(schema_for(topic), separators=(",", ":")).encode())
 
 
 def _encode(items: list[tuple[str, float, Mapping[str, object]]]) -> tuple[bytes | list[Record], int]:

@@ -287,8 +287,10 @@ def _encode_batch(items: Sequence[_Item]) -> bytes | None:
     return data
 
 
-def _schema_json(topic: str) -> bytes:
-    return json.dumps(schema_for(topic), separators=(",", ":")).encode()
+def declaration(topic: str) -> Declaration:
+    """The channel of ``topic`` for a sink of the recorder's messages: (topic, the recorder's schema name,
+    its JSON Schema as compact JSON bytes)."""
+    return (topic, schema_name(topic), json.dumps(schema_for(topic), separators=(",", ":")).encode())
 
 
 _Progress = Callable[[Mapping[str, int], int], None]
@@ -857,7 +859,7 @@ class McapRecorder:
         for topic in dict.fromkeys(topics):
             if topic not in self._declared:
                 self._declared.add(topic)
-                declarations.append((topic, schema_name(topic), _schema_json(topic)))
+                declarations.append(declaration(topic))
         return declarations
 
     def _valid_times(self, items: list[_Item]) -> list[_Item]:

@@ -402,9 +402,9 @@ def plot_ratio_map(sweep: Sweep, path: Path) -> Path | None:
     return path
 
 
-def write_report(sweep: Sweep, out_dir: Path) -> tuple[dict[str, Any], list[Path], list[str]]:
-    """Write ``summary.md``, ``sensitivity.json`` and the PNGs into ``out_dir``: (the figures, the files
-    written, notes on what was left out)."""
+def write_report(sweep: Sweep, out_dir: Path) -> tuple[dict[str, Any], dict[str, Any], list[Path], list[str]]:
+    """Write ``summary.md``, ``sensitivity.json`` and the PNGs into ``out_dir``: (the figures, the
+    sensitivity, the files written, notes on what was left out)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = summarize(sweep)
     written: list[Path] = []
@@ -452,4 +452,4 @@ def write_report(sweep: Sweep, out_dir: Path) -> tuple[dict[str, Any], list[Path
     summary = out_dir / "summary.md"
     summary.write_text("\n".join(md), encoding="utf-8")
     written.insert(0, summary)
-    return figures, written, notes
+    return figures, fits, written, notes
