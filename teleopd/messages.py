@@ -65,12 +65,16 @@ class AttitudeReading:
     flies it (PX4: ATTITUDE_TARGET's thrust, the attitude controller's own setpoint), or NaN when the
     autopilot does not report it. The control core uses it while teleopd is not steering, so its force
     observers track the vehicle with the thrust it really makes (a bumpless take-over).
+    ``specific_force_m_s2`` aids the detection observer's velocity (teleopd.estimation.aided_velocity).
     """
 
     stamp_s: float
     euler_rad: FloatArray
     body_rate_rad_s: FloatArray
     thrust_normalized: float = math.nan
+    specific_force_m_s2: tuple[float, float, float] | None = None
+    """The accelerometer's specific force (non-gravitational acceleration) in body FLU [m/s^2], level hover
+    about (0, 0, +g); None when the autopilot reports none recent (PX4: HIGHRES_IMU)."""
 
 
 @fast_frozen_init

@@ -380,9 +380,11 @@ class SimAutopilot(_SimDevice):
     def latest_attitude(self) -> AttitudeReading | None:
         """The vehicle's attitude now; during a link loss the last one heard (its stamp ages)."""
         self._sync()
-        euler, rates = self._world.uam_attitude()  # new arrays: no copy needed (read even when lost,
-        thrust = self._motors.thrust_normalized(self._world.uam_thrust_command_n())  # so the
-        reading = AttitudeReading(self._clock.now(), euler, rates, thrust)  # world's noise stays in step)
+        # Read even when lost, so the world's noise stays in step; new arrays: no copy needed.
+        euler, rates = self._world.uam_attitude()
+        thrust = self._motors.thrust_normalized(self._world.uam_thrust_command_n())
+        imu = self._world.uam_specific_force()
+        reading = AttitudeReading(self._clock.now(), euler, rates, thrust, imu)
         if self._link_losses:
             if self._lost_for_s(reading.stamp_s) is not None:
                 return self._last_attitude

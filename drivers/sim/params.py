@@ -420,6 +420,22 @@ class MocapParams:
 
 
 @dataclass(frozen=True)
+class ImuParams:
+    """The autopilot's accelerometer as PX4 streams it (HIGHRES_IMU: sensor_combined, already low-passed by
+    IMU_ACCEL_CUTOFF): the specific force in body FLU, biased and noisy."""
+
+    #: whether the simulated PX4 reports it (false: rehearse a vehicle whose IMU stream is off)
+    enabled: bool = _f(True, _Flag())
+    #: noise (std per axis) left after PX4's accelerometer low-pass: the frame's vibration (assumed, not
+    #: measured on the paper's vehicle: measure yours, PX4 vehicle_imu_status.var_accel in hover)
+    noise_m_s2: float = _f(0.5, _NONNEG)
+    #: corner of that noise (first-order low-pass of white noise; PX4's IMU_ACCEL_CUTOFF default 30 Hz)
+    noise_corner_hz: float = _f(30.0, _POS)
+    #: constant bias per body axis left by calibration (a few 0.01 m/s^2 on a calibrated Pixhawk)
+    bias_m_s2: tuple[float, float, float] = _f((0.05, -0.04, 0.08), _Vec(3))
+
+
+@dataclass(frozen=True)
 class AutopilotParams:
     """How the simulated PX4 starts and what its safety pilot does (the in-process sim autopilot reads
     these; PX4's own parameter names in the comments)."""
@@ -452,6 +468,7 @@ class SimParams:
     haptic: HapticParams = field(default_factory=HapticParams, metadata={"section": HapticParams})
     operator: OperatorParams = field(default_factory=OperatorParams, metadata={"section": OperatorParams})
     mocap: MocapParams = field(default_factory=MocapParams, metadata={"section": MocapParams})
+    imu: ImuParams = field(default_factory=ImuParams, metadata={"section": ImuParams})
     autopilot: AutopilotParams = field(default_factory=AutopilotParams, metadata={"section": AutopilotParams})
     #: faults to rehearse, applied at the device edge (drivers/sim/faults.py); empty: none
     faults: tuple[Fault, ...] = field(default=(), metadata={"faults": True})

@@ -31,6 +31,7 @@ class UamPlant:
     the step start; exact zero-order-hold update of the two lags; explicit Euler for the attitude with
     the updated rates):
       m v_dot = -m g e3 + F R(phi) e3 + f_ext - c_drag v        (Eq. (3), f_ext in W, N)
+    (``specific_force_w`` keeps v_dot + g e3 of the step: the accelerometer's quantity.)
       F <- F + (clip(F_cmd, 0, F_max) - F) (1 - exp(-dt/T_F))
       omega <- omega + (omega_cmd - omega) (1 - exp(-dt/T_omega))
       phi <- phi + dt Q(phi)^-1 omega
@@ -65,6 +66,10 @@ class UamPlant:
         self.cmd_wx = self.cmd_wy = self.cmd_wz = 0.0
         self.cmd_thrust_n = self.thrust_n
         self.on_ground = on_ground
+        self.specific_force_w: tuple[float, float, float] = (0.0, 0.0, gravity_m_s2)
+        """Non-gravitational acceleration over the last step [m/s^2, W] (what an accelerometer senses,
+        before rotation into the body): (F R e3 + f_ext - c v) / m; (0, 0, g) at rest in hover or on
+        the ground."""
         if on_ground:
             self.pz = self.ground_height_m
         self._cache_trig(self.roll, self.pitch, self.yaw)
@@ -108,11 +113,14 @@ class UamPlant:
         F = self.thrust_n
         m = self.mass_kg
         c = self.drag_n_s_m
-        inv_m_dt = dt / m
         b1 = cr * sp
-        vx = self.vx = self.vx + (F * (cy * b1 + sy * sr) + fx - c * self.vx) * inv_m_dt
-        vy = self.vy = self.vy + (F * (sy * b1 - cy * sr) + fy - c * self.vy) * inv_m_dt
-        vz = self.vz = self.vz + (F * cr * cp + fz - c * self.vz - m * self.gravity_m_s2) * inv_m_dt
+        inv_m_dt = dt / m
+        nx = F * (cy * b1 + sy * sr) + fx - c * self.vx  # the non-gravitational force [N, W]
+        ny = F * (sy * b1 - cy * sr) + fy - c * self.vy
+        nz = F * cr * cp + fz - c * self.vz
+        vx = self.vx = self.vx + nx * inv_m_dt
+        vy = self.vy = self.vy + ny * inv_m_dt
+        vz = self.vz = self.vz + (nz - m * self.gravity_m_s2) * inv_m_dt
         self.px += vx * dt
         self.py += vy * dt
         self.pz += vz * dt
@@ -120,8 +128,10 @@ class UamPlant:
             self.pz = self.ground_height_m
             self.vx = self.vy = self.vz = 0.0
             self.on_ground = True
+            self.specific_force_w = (0.0, 0.0, self.gravity_m_s2)  # the ground holds it: weight reacted
         else:
             self.on_ground = False
+            self.specific_force_w = (nx / m, ny / m, nz / m)
         # Actuator lags (exact for a setpoint held over the step).
         self.thrust_n = F + (self.cmd_thrust_n - F) * self._a_thrust
         a = self._a_rate

@@ -136,8 +136,9 @@ class World:
         self._dt = dt
         self._n = 0
         self._t_s = 0.0
-        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)]
-        rng_operator, rng_haptic, rng_attitude, rng_mocap = streams
+        # (spawn(5)'s first four children are spawn(4)'s: adding the IMU's stream moved no other noise)
+        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)]
+        rng_operator, rng_haptic, rng_attitude, rng_mocap, rng_imu = streams
         start = np.asarray(
             params.uam.start_position_m if hover_position_m is None else hover_position_m, dtype=np.float64
         )
@@ -161,6 +162,9 @@ class World:
         self._attitude_noise: list[float] = [0.0, 0.0, 0.0]
         self._attitude_noise_block: list[list[float]] = []
         self._attitude_noise_i = 0
+        self._rng_imu = rng_imu
+        self._imu_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._imu_noise_t_s: float | None = None
         self._operator_every = max(1, round(params.operator.update_period_s / dt))
         self._rx, self._ry, self._rz = params.uam_arm.gripper_offset_body_m
         self.nan_commands = 0
@@ -320,6 +324,43 @@ class World:
         u = self.uam
         n0, n1, n2 = self._attitude_noise
         return np.array((u.roll + n0, u.pitch + n1, u.yaw + n2)), np.array((u.wx, u.wy, u.wz))
+
+    def uam_specific_force(self) -> tuple[float, float, float] | None:
+        """The accelerometer's specific force [m/s^2, body FLU] now, as PX4 would stream it
+        (``sim.imu``): the plant's non-gravitational acceleration rotated into the true body frame, plus
+        the calibration bias and the vibration noise (white noise through a first-order low-pass at
+        ``noise_corner_hz``, std ``noise_m_s2``, advanced exactly over the time since the last read, so
+        two reads at one instant agree). None when ``sim.imu.enabled`` is false. Level hover: (0, 0, g)."""
+        imu = self.params.imu
+        if not imu.enabled:
+            return None
+        u = self.uam
+        ax, ay, az = u.specific_force_w
+        # W -> b: R(phi)^T a with R = Rz(yaw) Ry(pitch) Rx(roll) (ZYX Euler of b in W).
+        cr, sr = math.cos(u.roll), math.sin(u.roll)
+        cp, sp = math.cos(u.pitch), math.sin(u.pitch)
+        cy, sy = u.cy, u.sy
+        hx = cy * ax + sy * ay  # yaw undone
+        hy = -sy * ax + cy * ay
+        bx = cp * hx - sp * az  # pitch undone
+        bz1 = sp * hx + cp * az
+        by = cr * hy + sr * bz1  # roll undone
+        bz = -sr * hy + cr * bz1
+        t = self._t_s
+        last, self._imu_noise_t_s = self._imu_noise_t_s, t
+        sigma = imu.noise_m_s2
+        if sigma > 0.0 and last != t:
+            if last is None:  # stationary start: one draw of the noise's own distribution
+                keep, fresh = 0.0, sigma
+            else:
+                keep = math.exp(-2.0 * math.pi * imu.noise_corner_hz * (t - last))
+                fresh = sigma * math.sqrt(1.0 - keep * keep)
+            n0, n1, n2 = self._rng_imu.standard_normal(3).tolist()
+            o0, o1, o2 = self._imu_noise
+            self._imu_noise = (keep * o0 + fresh * n0, keep * o1 + fresh * n1, keep * o2 + fresh * n2)
+        e0, e1, e2 = self._imu_noise
+        b0, b1, b2 = imu.bias_m_s2
+        return (bx + b0 + e0, by + b1 + e1, bz + b2 + e2)
 
     def uam_thrust_command_n(self) -> float:
         """The collective thrust [N] the UAM is commanded now (clamped to [0, thrust_max_n]; the applied
