@@ -203,6 +203,8 @@ devices:                           # each chosen independently: sim | mock | a r
     attitude_rate_hz: 250.0        # Hz; ATTITUDE rate asked of PX4 (SET_MESSAGE_INTERVAL): the control rate (PX4 onboard default 100); 0: leave it
     attitude_target_rate_hz: 50.0  # Hz; ATTITUDE_TARGET rate asked of PX4 (the thrust it flies, for a bumpless take-over; PX4 onboard default 10); 0: leave it
     thrust_max_age_s: 0.25         # s; the attitude reading's thrust_normalized is NaN when the newest ATTITUDE_TARGET is older than this (2.5 periods at PX4's 10 Hz default)
+    imu_rate_hz: 250.0             # Hz; HIGHRES_IMU rate asked of PX4 (the accelerometer's specific force, for the extraction detector's velocity; PX4 sends at most one per IMU_INTEG_RATE sample, default 200 Hz; onboard default 50); 0: not asked and not used (the detector falls back to the mocap-only velocity)
+    imu_max_age_s: 0.02            # s; the attitude reading's specific_force_m_s2 is None when the newest HIGHRES_IMU is older than this (4 periods at PX4's 200 Hz IMU_INTEG_RATE)
   mocap:                           # the UAM rigid body from OptiTrack Motive (facts: shared/protocols/natnet.md)
     driver: sim                    # sim | mock | natnet (the keys below are the natnet driver's)
     server_address: 127.0.0.1      # IPv4 of the Motive PC (site-specific: set it in the site file; loopback = emulator)

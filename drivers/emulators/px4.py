@@ -30,7 +30,9 @@ The link (one UDP socket, an asyncio datagram endpoint on the running loop):
 * Also streamed at PX4's onboard defaults: ATTITUDE_TARGET 10 Hz (the attitude and normalised thrust
   flown, see :meth:`Px4Emulator._attitude_target`), EXTENDED_SYS_STATE 5 Hz (landed state),
   SYS_STATUS 5 Hz (a mocap-fed PX4's sensors, no battery), HOME_POSITION 0.5 Hz once home is set
-  (at arming: the position there; sent at once then). What a ground station expects of them [FS9].
+  (at arming: the position there; sent at once then), HIGHRES_IMU 50 Hz (the vehicle's accelerometer
+  and gyro in body FRD, see :meth:`Px4Emulator._highres_imu`; none from a world whose ``sim.imu`` is
+  off). What a ground station expects of them [FS9].
 * PING requests (target 0, 0) are sent back to the requester (MAVLink ping protocol, PX4's
   ``handle_message_ping``); FILE_TRANSFER_PROTOCOL requests get PX4-style NAKs (no files here), so a
   ground station's parameter download or metadata request falls back at once.
@@ -154,9 +156,10 @@ ATTITUDE_TARGET_RATE_HZ = 10.0
 EXTENDED_SYS_STATE_RATE_HZ = 5.0
 SYS_STATUS_RATE_HZ = 5.0
 HOME_POSITION_RATE_HZ = 0.5
+HIGHRES_IMU_RATE_HZ = 50.0
 """PX4's onboard-link defaults for these streams (``mavlink_main.cpp``, ``configure_streams_to_default``
 case MAVLINK_MODE_ONBOARD): ATTITUDE_TARGET 10 Hz, EXTENDED_SYS_STATE 5 Hz, SYS_STATUS 5 Hz,
-HOME_POSITION 0.5 Hz."""
+HOME_POSITION 0.5 Hz, HIGHRES_IMU 50 Hz."""
 TIMESYNC_RATE_HZ = 10.0
 """How often the emulator starts a TIMESYNC round trip with its peer [Hz] (its own choice: the fact sheet
 gives no PX4 rate)."""
@@ -368,6 +371,7 @@ class Px4Emulator(Px4Telemetry, Px4Receiver):
             mav.MAVLINK_MSG_ID_HOME_POSITION: _Stream(
                 "HOME_POSITION", HOME_POSITION_RATE_HZ, self._home_position
             ),
+            mav.MAVLINK_MSG_ID_HIGHRES_IMU: _Stream("HIGHRES_IMU", HIGHRES_IMU_RATE_HZ, self._highres_imu),
         }
         self._home_wire_m: Vec3 | None = None
         """Home in PX4's local frame [m] (x, y, z as LOCAL_POSITION_NED): the position at arming; None

@@ -57,6 +57,15 @@ HOME_ORIGIN_DEG_E7_MM = (473_977_420, 85_455_940, 488_000)
 home (PX4_HOME_LAT 47.397742, PX4_HOME_LON 8.545594, PX4_HOME_ALT 488 m). A mocap-only PX4 has a global
 position only once its EKF origin is set (PX4's HOME_POSITION stream sends only a home with a valid
 horizontal global position, ``streams/HOME_POSITION.hpp``); the emulator models a PX4 whose origin is set."""
+HIGHRES_IMU_FIELDS = (
+    mav.HIGHRES_IMU_UPDATED_XACC
+    | mav.HIGHRES_IMU_UPDATED_YACC
+    | mav.HIGHRES_IMU_UPDATED_ZACC
+    | mav.HIGHRES_IMU_UPDATED_XGYRO
+    | mav.HIGHRES_IMU_UPDATED_YGYRO
+    | mav.HIGHRES_IMU_UPDATED_ZGYRO
+)
+"""HIGHRES_IMU ``fields_updated``: accel and gyro x, y, z (bits 0-5, common.xml HIGHRES_IMU_UPDATED_FLAGS)."""
 _FIRMWARE_RELEASE_TYPE = 255
 CAPABILITIES = (
     mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -163,6 +172,22 @@ class Px4Telemetry:
         else:
             rates = body_flu_frd(s.body_rate_rad_s)
         return self._tx.attitude_target_encode(self._boot_ms(now), 0, q_wire, *rates, thrust)
+
+    def _highres_imu(self, now: float) -> Any:
+        """HIGHRES_IMU (105): the plant's accelerometer (``Plant.specific_force``: the world's
+        ``uam_specific_force()``, with its bias and noise) and gyro (the body rates flown), body FLU ->
+        FRD; ``time_usec`` on the emulator's boot clock; ``fields_updated`` the accel and gyro bits (PX4's
+        stream sets both in every message, ``streams/HIGHRES_IMU.hpp``; the magnetometer, pressure and
+        temperature fields are 0 and not flagged). None (nothing sent) when the plant reports no specific
+        force (``sim.imu.enabled`` false)."""
+        force = self._plant.specific_force()
+        if force is None:
+            return None
+        ax, ay, az = body_flu_frd(force)
+        p, q, r = body_flu_frd(self._plant.sample().body_rate_rad_s)
+        return self._tx.highres_imu_encode(
+            self._boot_us(now), ax, ay, az, p, q, r, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, HIGHRES_IMU_FIELDS
+        )
 
     def _landed_state(self) -> int:
         """MAV_LANDED_STATE as PX4's EXTENDED_SYS_STATE stream derives it

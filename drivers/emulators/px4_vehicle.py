@@ -94,6 +94,10 @@ class Plant(Protocol):
     def note_controller_up(self, t_s: float) -> None:
         """The offboard controller's first setpoint arrived at ``t_s`` [s] (a world starts its person)."""
 
+    def specific_force(self) -> Vec3 | None:
+        """The accelerometer's specific force at the plant's time [m/s^2, body FLU] (level hover about
+        (0, 0, +g)); None when the plant has no IMU to report."""
+
 
 class WorldPlant:
     """The simulated world's UAM (see the module docstring). The world may be shared with other devices."""
@@ -146,6 +150,17 @@ class WorldPlant:
         note = getattr(self._world, "note_controller_up", None)
         if note is not None:
             note(t_s)
+
+    def specific_force(self) -> Vec3 | None:
+        """``world.uam_specific_force()``: the world's accelerometer (its bias and vibration noise), None
+        when ``sim.imu.enabled`` is false (or the world has no IMU model)."""
+        read = getattr(self._world, "uam_specific_force", None)
+        if read is None:
+            return None
+        force = read()
+        if force is None:
+            return None
+        return (float(force[0]), float(force[1]), float(force[2]))
 
 
 class PointMassPlant:
@@ -238,6 +253,16 @@ class PointMassPlant:
 
     def note_controller_up(self, t_s: float) -> None:
         """Nothing to start on a point mass."""
+
+    def specific_force(self) -> Vec3 | None:
+        """An ideal accelerometer: in the air only the thrust acts besides gravity, (0, 0, thrust / m) in
+        body FLU; on the ground the ground holds the weight, (0, 0, g) in W turned into the body frame
+        (ZYX Euler: R^T e3 g = g (-sin pitch, sin roll cos pitch, cos roll cos pitch)). No noise, no bias."""
+        if not self._landed:
+            return (0.0, 0.0, self._thrust_n / self._m)
+        roll, pitch, _ = self._e
+        g, cp = self._g, math.cos(pitch)
+        return (-g * math.sin(pitch), g * math.sin(roll) * cp, g * math.cos(roll) * cp)
 
 
 @dataclass(frozen=True)

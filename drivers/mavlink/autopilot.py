@@ -29,7 +29,11 @@ What it does (issue 5; facts from ``shared/protocols/mavlink-px4.md``, cited by 
   (:mod:`drivers.mavlink.px4_modes`); ATTITUDE -> :meth:`latest_attitude` (the controller's phi);
   ATTITUDE_TARGET -> the reading's ``thrust_normalized`` (the collective thrust PX4 flies, whatever
   mode flies it: what a bumpless take-over needs; asked at ``attitude_target_rate_hz``, NaN when older
-  than ``thrust_max_age_s``); EXTENDED_SYS_STATE -> ``status().landed_state``;
+  than ``thrust_max_age_s``); HIGHRES_IMU -> the reading's ``specific_force_m_s2`` (the accelerometer's
+  specific force, body FRD -> FLU, for the extraction detector's velocity; asked at ``imu_rate_hz``,
+  None when older than ``imu_max_age_s``, and unused with ``imu_rate_hz`` 0; a value that is not finite or
+  beyond 16 g is counted in ``imu_rejected`` and logged at a bounded rate); EXTENDED_SYS_STATE ->
+  ``status().landed_state``;
   ATTITUDE_QUATERNION, LOCAL_POSITION_NED, BATTERY_STATUS when present; STATUSTEXT to the log at a
   bounded rate, and kept as the reason for a refused command; the autopilot's TIMESYNC requests are
   answered on the daemon clock (section 7), so PX4 can map the mocap poses' capture stamps. Every
@@ -201,6 +205,8 @@ class MavlinkAutopilot(LinkPartner, TelemetryIntake, AutopilotCommands, Autopilo
         self._battery: BatteryReading | None = None
         self._thrust: tuple[float, float] | None = None
         """The newest ATTITUDE_TARGET: (arrival [s], collective thrust [0, 1])."""
+        self._imu: tuple[float, tuple[float, float, float]] | None = None
+        """The newest HIGHRES_IMU: (arrival [s], specific force in body FLU [m/s^2])."""
         self._landed: tuple[float, LandedState] | None = None
         """The newest EXTENDED_SYS_STATE: (arrival [s], landed state)."""
         # Out.
@@ -232,6 +238,8 @@ class MavlinkAutopilot(LinkPartner, TelemetryIntake, AutopilotCommands, Autopilo
         self.mocap_sent = 0
         self.mocap_dropped = 0
         self.attitude_received = 0
+        self.imu_received = 0
+        self.imu_rejected = 0
         self.telemetry_invalid = 0
         self.foreign_packets = 0
         self.spoofed_packets = 0
@@ -253,6 +261,7 @@ class MavlinkAutopilot(LinkPartner, TelemetryIntake, AutopilotCommands, Autopilo
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._on_local_position,
             mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._on_battery,
             mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._on_attitude_target,
+            mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: self._on_highres_imu,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._on_extended_sys_state,
             mavlink.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
             mavlink.MAVLINK_MSG_ID_COMMAND_ACK: self._on_command_ack,
@@ -344,7 +353,10 @@ class MavlinkAutopilot(LinkPartner, TelemetryIntake, AutopilotCommands, Autopilo
         ATTITUDE_TARGET (what PX4's controllers fly in any mode) when that arrived at most
         ``thrust_max_age_s`` before the reading (or after it), else NaN: none yet, or PX4 stopped
         sending it (PX4 publishes no attitude setpoint while it flies teleopd's body rates in OFFBOARD,
-        so there its ATTITUDE_TARGET may stop). Never blocks; safe in the hot loop."""
+        so there its ATTITUDE_TARGET may stop). ``specific_force_m_s2`` is the newest HIGHRES_IMU's
+        accelerometer reading in body FLU [m/s^2] (level hover about (0, 0, +9.81)) by the same rule with
+        ``imu_max_age_s``, else None (none yet, PX4 stopped sending it, or ``imu_rate_hz`` 0). Never
+        blocks; safe in the hot loop."""
         return self._attitude
 
     def latest_quaternion(self) -> QuaternionReading | None:
@@ -554,6 +566,8 @@ class MavlinkAutopilot(LinkPartner, TelemetryIntake, AutopilotCommands, Autopilo
             "mocap_sent": self.mocap_sent,
             "mocap_dropped": self.mocap_dropped,
             "attitude_received": self.attitude_received,
+            "imu_received": self.imu_received,
+            "imu_rejected": self.imu_rejected,
             "telemetry_invalid": self.telemetry_invalid,
             "heartbeats_sent": self.heartbeats_sent,
             "foreign_packets": self.foreign_packets,

@@ -33,6 +33,9 @@ ANSWER_TIMEOUT_MIN_S = 0.5
 """Each question after the heartbeat (version, parameter) gets at least this long to be answered [s]."""
 ATTITUDE_WAIT_S = 1.0
 """How long the doctor waits for an ATTITUDE after the heartbeat [s] (PX4 streams it at 100 Hz)."""
+IMU_WAIT_S = 1.0
+"""How long the doctor waits for a HIGHRES_IMU after the heartbeat [s] (PX4 streams it at 50 Hz on an
+Onboard link by default, ``mavlink_main.cpp``)."""
 ODOMETRY_MIN_PX4 = (1, 14)
 """PX4 takes ODOMETRY poses in LOCAL_FRD from v1.14 (fact sheet section 7)."""
 OFFBOARD_LOSS_ACTIONS = {
@@ -82,6 +85,7 @@ async def probe_autopilot_async(url: str, timeout_s: float) -> dict[str, object]
             "heartbeat_timeout_s": timeout_s,
             "attitude_rate_hz": 0.0,
             "attitude_target_rate_hz": 0.0,
+            "imu_rate_hz": 0.0,
         },
         "probe",
     )
@@ -137,7 +141,8 @@ Check = tuple[str, str, str, str]
 def doctor_checks(device: str, settings: MavlinkSettings, params: Any) -> list[Check]:
     """``teleopd doctor`` for an autopilot on the MAVLink driver: read only (no command, no setpoint, no
     stream-rate change). Checks that the link opens, that an autopilot answers and is PX4, its firmware
-    (ODOMETRY needs PX4 >= 1.14), COM_OF_LOSS_T and COM_OBL_RC_ACT, that ATTITUDE streams, and (from the
+    (ODOMETRY needs PX4 >= 1.14), COM_OF_LOSS_T and COM_OBL_RC_ACT, that ATTITUDE streams, that
+    HIGHRES_IMU streams (unless ``imu_rate_hz`` is 0: not used), and (from the
     config alone, whatever the link does) whether a UDP link is signed (:func:`signing_check`).
     ``params`` (RuntimeParams) is not needed. Runs its own event loop: call it from synchronous code."""
     del params
@@ -184,7 +189,9 @@ def signing_check(device: str, settings: MavlinkSettings) -> Check | None:
 
 async def _doctor(device: str, settings: MavlinkSettings) -> list[Check]:
     url = settings.url
-    read_only = dataclasses.replace(settings, attitude_rate_hz=0.0, attitude_target_rate_hz=0.0)
+    read_only = dataclasses.replace(
+        settings, attitude_rate_hz=0.0, attitude_target_rate_hz=0.0, imu_rate_hz=0.0
+    )
     ap = MavlinkAutopilot(device, read_only, MonotonicClock())
     try:
         await ap.open()
@@ -254,9 +261,28 @@ async def _doctor(device: str, settings: MavlinkSettings) -> list[Check]:
                     "set the link's MAV_x_MODE to Onboard (it streams ATTITUDE)",
                 )
             )
+        if settings.imu_rate_hz > 0.0:
+            out.append(await _imu_check(device, ap, settings.imu_rate_hz))
         return out
     finally:
         await ap.close()
+
+
+async def _imu_check(device: str, ap: MavlinkAutopilot, rate_hz: float) -> Check:
+    """Whether HIGHRES_IMU (the accelerometer the extraction detector's velocity uses) streams at PX4's
+    own rate (the doctor asks for no rate)."""
+    name = f"{device} HIGHRES_IMU"
+    if await ap.wait_message(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, IMU_WAIT_S) is not None:
+        return (name, "ok", f"streaming (teleopd asks for {rate_hz:g} Hz when it runs)", "")
+    return (
+        name,
+        "warn",
+        f"no HIGHRES_IMU within {IMU_WAIT_S} s of the heartbeat: the extraction detector would fall back "
+        "to the mocap-only velocity",
+        "set the link's MAV_x_MODE to Onboard (it streams HIGHRES_IMU; teleopd asks for "
+        "devices.autopilot.imu_rate_hz at connect), or set devices.autopilot.imu_rate_hz: 0 to fly "
+        "without it",
+    )
 
 
 async def _attitude_arrives(ap: MavlinkAutopilot) -> bool:

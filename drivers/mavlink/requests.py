@@ -25,9 +25,9 @@ _log = structlog.get_logger("teleopd.mavlink")
 
 
 class AutopilotRequests:
-    """Connect-time configuration and requests: the ATTITUDE_TARGET stream rate, the failsafe parameters
-    read back, PARAM_REQUEST_READ with retries, MAV_CMD_REQUEST_MESSAGE, waits for a message or a
-    heartbeat.
+    """Connect-time configuration and requests: the ATTITUDE, ATTITUDE_TARGET and HIGHRES_IMU stream
+    rates, the failsafe parameters read back, PARAM_REQUEST_READ with retries, MAV_CMD_REQUEST_MESSAGE,
+    waits for a message or a heartbeat.
 
     A part of :class:`~drivers.mavlink.autopilot.MavlinkAutopilot` (its base class): it uses the
     driver's state set up in ``MavlinkAutopilot.__init__``; not usable alone.
@@ -37,9 +37,9 @@ class AutopilotRequests:
     # Connect-time configuration: stream rate, failsafe parameters
     # =========================================================================================
     async def _configure_stream(self) -> None:
-        """Ask PX4 for ATTITUDE at ``attitude_rate_hz`` and ATTITUDE_TARGET at ``attitude_target_rate_hz``
-        (0: not asked), and read COM_OF_LOSS_T / COM_OBL_RC_ACT (logged). Runs in the background after
-        each (re)connection; every wait bounded."""
+        """Ask PX4 for ATTITUDE at ``attitude_rate_hz``, ATTITUDE_TARGET at ``attitude_target_rate_hz`` and
+        HIGHRES_IMU at ``imu_rate_hz`` (0: not asked), and read COM_OF_LOSS_T / COM_OBL_RC_ACT (logged).
+        Runs in the background after each (re)connection; every wait bounded."""
         try:
             streams = (
                 ("ATTITUDE", mavlink.MAVLINK_MSG_ID_ATTITUDE, self.settings.attitude_rate_hz),
@@ -48,6 +48,7 @@ class AutopilotRequests:
                     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET,
                     self.settings.attitude_target_rate_hz,
                 ),
+                ("HIGHRES_IMU", mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, self.settings.imu_rate_hz),
             )
             for name, msg_id, rate in streams:
                 if rate <= 0.0:

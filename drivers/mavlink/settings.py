@@ -92,6 +92,8 @@ DEFAULTS: Mapping[str, Any] = {
     "attitude_rate_hz": 250.0,
     "attitude_target_rate_hz": 50.0,
     "thrust_max_age_s": 0.25,
+    "imu_rate_hz": 250.0,
+    "imu_max_age_s": 0.02,
 }
 """Values for keys a section leaves out (the same as config/default.yaml's ``devices.autopilot``):
 PX4 SITL's onboard port; the vehicle's system id and MAV_COMP_ID_ONBOARD_COMPUTER; 2 missed 1 Hz
@@ -99,7 +101,11 @@ heartbeats; 0.5 s per command try and 2 retries (1.5 s in all, inside the daemon
 ODOMETRY in LOCAL_FRD; hold on stop; no signing; ATTITUDE at 250 Hz, the control rate (PX4 streams 100 Hz
 on its onboard link by default, older than one 4 ms control tick by up to 10 ms); ATTITUDE_TARGET (the
 thrust PX4 flies) at 50 Hz (PX4's onboard default is 10 Hz, ``mavlink_main.cpp``); a thrust older than
-0.25 s (2.5 periods of PX4's default rate, should the rate request be refused) is not reported."""
+0.25 s (2.5 periods of PX4's default rate, should the rate request be refused) is not reported;
+HIGHRES_IMU (the accelerometer's specific force, for the detection velocity) at 250 Hz, asked as
+ATTITUDE is (PX4 sends one per ``vehicle_imu`` sample, ``IMU_INTEG_RATE`` default 200 Hz, so it delivers
+at most that; onboard default 50 Hz, ``mavlink_main.cpp``), and not reported when older than 0.02 s
+(4 periods at 200 Hz)."""
 
 _KEYS = ("driver", *DEFAULTS)
 
@@ -114,7 +120,10 @@ class MavlinkSettings:
     ``attitude_rate_hz`` is asked of PX4 for ATTITUDE with SET_MESSAGE_INTERVAL (0: leave PX4's rate),
     ``attitude_target_rate_hz`` likewise for ATTITUDE_TARGET. ``thrust_max_age_s``: the attitude reading
     carries the thrust of the newest ATTITUDE_TARGET only if it arrived at most this long before the
-    ATTITUDE (else NaN) [s].
+    ATTITUDE (else NaN) [s]. ``imu_rate_hz`` is asked of PX4 for HIGHRES_IMU (0: not asked and not used:
+    the reading's ``specific_force_m_s2`` stays None); ``imu_max_age_s``: the reading carries the newest
+    HIGHRES_IMU's specific force only if it arrived at most this long before the ATTITUDE (or after it),
+    else None [s].
     """
 
     url: str
@@ -132,6 +141,8 @@ class MavlinkSettings:
     attitude_rate_hz: float
     attitude_target_rate_hz: float
     thrust_max_age_s: float
+    imu_rate_hz: float
+    imu_max_age_s: float
 
     @property
     def command_budget_s(self) -> float:
@@ -272,6 +283,8 @@ def parse_mavlink_settings(section: Mapping[str, Any], path: str) -> MavlinkSett
         "attitude_rate_hz": lambda v: _nonneg(v, 1000.0),  # MAVLink streams: PX4 sends at most ~1 kHz
         "attitude_target_rate_hz": lambda v: _nonneg(v, 1000.0),
         "thrust_max_age_s": lambda v: _positive(v, 10.0),
+        "imu_rate_hz": lambda v: _nonneg(v, 1000.0),
+        "imu_max_age_s": lambda v: _positive(v, 1.0),  # an acceleration older than 1 s aids nothing
     }
     parsed: dict[str, Any] = {}
     for key, parse in parsers.items():
@@ -310,6 +323,8 @@ def parse_mavlink_settings(section: Mapping[str, Any], path: str) -> MavlinkSett
         attitude_rate_hz=parsed["attitude_rate_hz"],
         attitude_target_rate_hz=parsed["attitude_target_rate_hz"],
         thrust_max_age_s=parsed["thrust_max_age_s"],
+        imu_rate_hz=parsed["imu_rate_hz"],
+        imu_max_age_s=parsed["imu_max_age_s"],
     )
 
 

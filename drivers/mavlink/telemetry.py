@@ -50,12 +50,26 @@ _PERCENT = 100
 _UINT16_MAX = 0xFFFF
 """BATTERY_STATUS cell voltage meaning "no such cell" (common.xml)."""
 
+_STANDARD_GRAVITY_M_S2 = 9.80665
+"""g0 [m/s^2] (ISO 80000-3): the unit of accelerometer ranges."""
+
+ACCEL_LIMIT_M_S2 = 16.0 * _STANDARD_GRAVITY_M_S2
+"""Largest specific force magnitude a HIGHRES_IMU may report [m/s^2]: 16 g, the accelerometer full scale
+PX4's IMU drivers configure on Pixhawk-class boards (the InvenSense drivers' ACCEL_FS_SEL_16G,
+``src/drivers/imu/invensense/``). A larger value cannot be a measurement: a corrupt or foreign packet."""
+
+_ACCEL_UPDATED = (
+    mavlink.HIGHRES_IMU_UPDATED_XACC | mavlink.HIGHRES_IMU_UPDATED_YACC | mavlink.HIGHRES_IMU_UPDATED_ZACC
+)
+"""HIGHRES_IMU ``fields_updated`` bits 0-2 (common.xml HIGHRES_IMU_UPDATED_FLAGS): xacc, yacc, zacc are
+new. PX4 sets them (and the gyro's) in every message (``streams/HIGHRES_IMU.hpp``)."""
+
 _log = structlog.get_logger("teleopd.mavlink")
 
 
 class TelemetryIntake:
     """The autopilot's messages into the driver's latest-value readings: ATTITUDE, ATTITUDE_TARGET,
-    EXTENDED_SYS_STATE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, BATTERY_STATUS, STATUSTEXT,
+    HIGHRES_IMU, EXTENDED_SYS_STATE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, BATTERY_STATUS, STATUSTEXT,
     COMMAND_ACK, TIMESYNC, PARAM_VALUE (module docstring of :mod:`drivers.mavlink.autopilot`, *In*).
 
     A part of :class:`~drivers.mavlink.autopilot.MavlinkAutopilot` (its base class): it uses the
@@ -69,7 +83,11 @@ class TelemetryIntake:
             self.telemetry_invalid += 1
             return
         self._attitude = AttitudeReading(
-            t, np.array(euler_px4_to_world(e, self._frame)), np.array(body_frd_to_flu(w)), self._thrust_at(t)
+            t,
+            np.array(euler_px4_to_world(e, self._frame)),
+            np.array(body_frd_to_flu(w)),
+            self._thrust_at(t),
+            self._specific_force_at(t),
         )
         self.attitude_received += 1
 
@@ -91,7 +109,49 @@ class TelemetryIntake:
         self._thrust = (t, thrust)
         att = self._attitude
         if att is not None:
-            self._attitude = AttitudeReading(att.stamp_s, att.euler_rad, att.body_rate_rad_s, thrust)
+            self._attitude = AttitudeReading(
+                att.stamp_s, att.euler_rad, att.body_rate_rad_s, thrust, att.specific_force_m_s2
+            )
+
+    def _specific_force_at(self, t: float) -> tuple[float, float, float] | None:
+        """The newest HIGHRES_IMU specific force if it arrived within ``imu_max_age_s`` before ``t``."""
+        imu = self._imu
+        if imu is None or t - imu[0] > self.settings.imu_max_age_s:
+            return None
+        return imu[1]
+
+    def _on_highres_imu(self, msg: Any, t: float) -> None:
+        """HIGHRES_IMU (105): keep its accelerometer reading ``xacc, yacc, zacc`` (the specific force,
+        m/s^2, body FRD; PX4: the selected IMU's, minus EKF2's bias estimate) in body FLU and give the
+        current attitude reading the new one (as ATTITUDE_TARGET's thrust). Ignored when ``imu_rate_hz``
+        is 0 (not used), and when ``fields_updated`` is set but lacks the accel bits (no new accel in
+        this message; 0, as a sender that does not fill it sends, is taken as new). A non-finite value
+        or one beyond :data:`ACCEL_LIMIT_M_S2` is counted (``imu_rejected``, ``telemetry_invalid``),
+        logged at most once per PROBLEM_LOG_INTERVAL_S, and not used."""
+        if self.settings.imu_rate_hz <= 0.0:
+            return
+        updated = int(msg.fields_updated)
+        if updated and updated & _ACCEL_UPDATED != _ACCEL_UPDATED:
+            return
+        a = (float(msg.xacc), float(msg.yacc), float(msg.zacc))
+        if not _finite(*a) or math.hypot(*a) > ACCEL_LIMIT_M_S2:
+            self.telemetry_invalid += 1
+            self.imu_rejected += 1
+            self._problem(
+                "autopilot_imu_rejected",
+                reason=f"specific force not finite or beyond {ACCEL_LIMIT_M_S2:.0f} m/s^2 (16 g)",
+                xyz_frd_m_s2=a,
+                count=self.imu_rejected,
+            )
+            return
+        force = body_frd_to_flu(a)
+        self._imu = (t, force)
+        self.imu_received += 1
+        att = self._attitude
+        if att is not None:
+            self._attitude = AttitudeReading(
+                att.stamp_s, att.euler_rad, att.body_rate_rad_s, att.thrust_normalized, force
+            )
 
     def _on_extended_sys_state(self, msg: Any, t: float) -> None:
         """EXTENDED_SYS_STATE (245): the landed state (:data:`_LANDED_STATES`)."""

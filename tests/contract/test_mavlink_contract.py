@@ -114,10 +114,11 @@ def test_doctor_on_the_px4_emulator_passes_every_check() -> None:
 
     asyncio.run(serve_and_check())
     checks = result["checks"]
-    # then every link line is ok: PX4 found, v1.14.3, both failsafe params read, ATTITUDE streaming;
-    # the last line warns that this UDP link is unsigned (the emulator does not model signing)
-    assert [level for _, level, _, _ in checks] == ["ok"] * 5 + ["warn"], checks
-    assert checks[5][0] == "autopilot signing" and "signing_key_file" in checks[5][3]
+    # then every link line is ok: PX4 found, v1.14.3, both failsafe params read, ATTITUDE and HIGHRES_IMU
+    # streaming; the last line warns that this UDP link is unsigned (the emulator does not model signing)
+    assert [level for _, level, _, _ in checks] == ["ok"] * 6 + ["warn"], checks
+    assert checks[5][0] == "autopilot HIGHRES_IMU" and "250 Hz" in checks[5][2]
+    assert checks[6][0] == "autopilot signing" and "signing_key_file" in checks[6][3]
     assert "PX4 QUADROTOR" in checks[0][2] and "1.14.3" in checks[1][2]
     assert "1 s offboard-loss" in checks[2][2] and "(Position)" in checks[3][2]
     # and it changed nothing: its only command was the request for AUTOPILOT_VERSION

@@ -401,12 +401,17 @@ def test_on_connect_the_attitude_rate_is_asked_and_failsafe_params_are_read() ->
             # when the driver connects
             await ap.open()
             await until(lambda: ap.offboard_loss_action is not None, what="params read")
-            # then it asked for ATTITUDE every 5000 us and ATTITUDE_TARGET (the thrust PX4 flies) every
-            # 20000 us (the 50 Hz default), and knows PX4's offboard-loss failsafe
+            # then it asked for ATTITUDE every 5000 us, ATTITUDE_TARGET (the thrust PX4 flies) every
+            # 20000 us (the 50 Hz default) and HIGHRES_IMU every 4000 us (the 250 Hz default), and knows
+            # PX4's offboard-loss failsafe
             intervals = [
                 c for c in peer.of_type("COMMAND_LONG") if c.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
             ]
-            assert [(c.param1, c.param2) for c in intervals] == [(30.0, 5000.0), (83.0, 20000.0)]
+            assert [(c.param1, c.param2) for c in intervals] == [
+                (30.0, 5000.0),
+                (83.0, 20000.0),
+                (105.0, 4000.0),
+            ]
             assert ap.offboard_loss_timeout_s == pytest.approx(0.8) and ap.offboard_loss_action == 4
         finally:
             await ap.close()
@@ -510,6 +515,112 @@ def test_attitude_reading_carries_the_thrust_of_the_newest_attitude_target_nan_w
     run(body())
 
 
+ACCEL_AND_GYRO = 0b111111
+"""HIGHRES_IMU fields_updated as PX4 sends it: accel and gyro x, y, z (bits 0-5)."""
+
+
+def highres_imu(
+    peer: FakePx4, acc_frd: tuple[float, float, float], fields_updated: int = ACCEL_AND_GYRO
+) -> Any:
+    """A HIGHRES_IMU from ``peer``: accel ``acc_frd`` [m/s^2, body FRD], gyro 0, the rest 0."""
+    return peer.mav.highres_imu_encode(1_000, *acc_frd, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, fields_updated)
+
+
+def specific_force(ap: MavlinkAutopilot) -> tuple[float, float, float] | None:
+    a = ap.latest_attitude()
+    return None if a is None else a.specific_force_m_s2
+
+
+def test_attitude_reading_carries_the_newest_highres_imu_specific_force_in_flu_none_when_old() -> None:
+    async def body() -> None:
+        async with connected({"imu_max_age_s": 0.1}) as (peer, ap, _):
+            # given PX4's ATTITUDE stream and no HIGHRES_IMU yet: no specific force known
+            await until(lambda: ap.latest_attitude() is not None, what="an attitude")
+            assert specific_force(ap) is None
+            # when PX4 reports its accelerometer in body FRD: 0.5 forward, 0.3 right, 9.81 "down" (level
+            # hover reads -g on FRD z: the thrust pushes up)
+            peer.send(highres_imu(peer, (0.5, 0.3, -9.81)))
+            # then the reading carries it in body FLU (x, -y, -z), the angles still ATTITUDE's
+            await until(lambda: specific_force(ap) is not None, what="the specific force in the reading")
+            assert specific_force(ap) == pytest.approx((0.5, -0.3, 9.81))
+            a = ap.latest_attitude()
+            assert a is not None and a.euler_rad == pytest.approx([0.05, 0.1, -0.5])
+            assert ap.imu_received == 1 and ap.statistics()["imu_received"] == 1
+            # and once HIGHRES_IMU is older than imu_max_age_s at a new ATTITUDE, it is None again
+            await until(lambda: specific_force(ap) is None, what="the specific force aged out")
+
+    run(body())
+
+
+def test_highres_imu_not_finite_or_beyond_16_g_is_rejected_counted_logged_and_the_last_good_kept() -> None:
+    async def body() -> None:
+        # given a good HIGHRES_IMU in the reading (a long max age: the ATTITUDE stream keeps it)
+        async with connected({"imu_max_age_s": 1.0}) as (peer, ap, _):
+            await until(lambda: ap.latest_attitude() is not None, what="an attitude")
+            peer.send(highres_imu(peer, (0.0, 0.0, -9.81)))
+            await until(lambda: ap.imu_received == 1, what="the good sample")
+            # when PX4 (or a corrupt packet) reports a NaN, an infinity and 17 g on one axis
+            with structlog.testing.capture_logs() as logs:
+                peer.send(highres_imu(peer, (math.nan, 0.0, -9.81)))
+                peer.send(highres_imu(peer, (0.0, math.inf, -9.81)))
+                peer.send(highres_imu(peer, (0.0, 0.0, -17.0 * 9.80665)))
+                await until(lambda: ap.imu_rejected == 3, what="three rejected")
+            # then each is counted, none is used, and the problem is logged once (rate-limited)
+            assert ap.telemetry_invalid == 3 and ap.statistics()["imu_rejected"] == 3
+            assert specific_force(ap) == pytest.approx((0.0, 0.0, 9.81))
+            assert [e["event"] for e in logs].count("autopilot_imu_rejected") == 1
+            # and 15.9 g is a measurement (inside the sensor's 16 g range)
+            peer.send(highres_imu(peer, (0.0, 0.0, -15.9 * 9.80665)))
+            await until(lambda: ap.imu_received == 2, what="the large good sample")
+            assert specific_force(ap) == pytest.approx((0.0, 0.0, 15.9 * 9.80665))
+
+    run(body())
+
+
+def test_highres_imu_without_the_accel_updated_bits_is_not_taken_as_a_new_accel_sample() -> None:
+    async def body() -> None:
+        async with connected({"imu_max_age_s": 1.0}) as (peer, ap, _):
+            await until(lambda: ap.latest_attitude() is not None, what="an attitude")
+            # given a sender that fills fields_updated: only the gyro bits, then only x and y accel
+            peer.send(highres_imu(peer, (1.0, 2.0, 3.0), fields_updated=0b111000))
+            peer.send(highres_imu(peer, (1.0, 2.0, 3.0), fields_updated=0b011))
+            # and one that leaves it 0 (says nothing: taken as new)
+            peer.send(highres_imu(peer, (4.0, 5.0, 6.0), fields_updated=0))
+            await until(lambda: ap.imu_received == 1, what="one sample taken")
+            # then only the last was taken, and nothing was counted as bad
+            assert specific_force(ap) == pytest.approx((4.0, -5.0, -6.0))
+            assert ap.imu_rejected == 0 and ap.telemetry_invalid == 0
+
+    run(body())
+
+
+def test_imu_rate_0_neither_asks_for_highres_imu_nor_uses_it() -> None:
+    async def body() -> None:
+        async with connected({"imu_rate_hz": 0.0}) as (peer, ap, _):
+            # given the driver done with its stream requests (it reads the failsafe params after them)
+            await until(lambda: len(peer.of_type("PARAM_REQUEST_READ")) > 0, what="the param reads")
+            await until(lambda: ap.latest_attitude() is not None, what="an attitude")
+            # when PX4 streams HIGHRES_IMU anyway (its onboard default is 50 Hz), then an ATTITUDE_TARGET
+            peer.send(highres_imu(peer, (0.0, 0.0, -9.81)))
+            peer.send(peer.mav.attitude_target_encode(1, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, 0.43))
+
+            def thrust_seen() -> bool:
+                a = ap.latest_attitude()
+                return a is not None and not math.isnan(a.thrust_normalized)
+
+            await until(thrust_seen, what="the ATTITUDE_TARGET after it")
+            # then the reading has no specific force, and no HIGHRES_IMU rate was asked for
+            assert specific_force(ap) is None and ap.imu_received == 0
+            intervals = [
+                c.param1
+                for c in peer.of_type("COMMAND_LONG")
+                if c.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+            ]
+            assert float(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU) not in intervals
+
+    run(body())
+
+
 @pytest.mark.parametrize(
     ("landed_state", "expected"),
     [
@@ -572,6 +683,45 @@ def test_against_the_px4_emulator_thrust_and_landed_state_are_what_it_flies(
                 # landed state is PX4's
                 assert reading() == pytest.approx(thrust, abs=0.02)
                 assert ap.status().landed_state is landed
+            finally:
+                await ap.close()
+        finally:
+            await emu.stop()
+
+    run(body())
+
+
+def test_against_the_px4_emulator_the_reading_carries_the_worlds_specific_force() -> None:
+    from drivers.sim.params import SimParams
+    from drivers.sim.world import World
+
+    async def body() -> None:
+        # given the emulator hovering the world, whose accelerometer is noise-free with a bias large
+        # enough to tell each axis's sign (1, 2, 0) m/s^2 in body FLU
+        sim = {
+            "autopilot": {"start": "air_offboard"},
+            "imu": {"noise_m_s2": 0.0, "bias_m_s2": [1.0, 2.0, 0.0]},
+        }
+        world = World(SimParams.from_mapping(sim, "test"), 0, DEFAULT_CONFIG_PATH.parent / "haptic_arm.urdf")
+        clock = MonotonicClock()
+        emu = Px4Emulator(clock, world, start_armed=True)
+        await emu.start()
+        try:
+            # when the driver connects with the default settings (HIGHRES_IMU asked at 250 Hz)
+            ap = MavlinkAutopilot("autopilot", make_settings(emu.url_for_driver()), clock)
+            await ap.open()
+            try:
+                await until(lambda: specific_force(ap) is not None, what="a specific force")
+                # then the reading's specific force is the world's (FRD on the wire, FLU again here)
+                got, expected = specific_force(ap), world.uam_specific_force()
+                assert got is not None and expected is not None
+                assert got == pytest.approx(expected, abs=0.2)
+                assert got == pytest.approx((1.0, 2.0, 9.8), abs=0.5)
+                # and the emulator streams it faster than PX4's 50 Hz onboard default (the rate asked)
+                n0 = ap.imu_received
+                await asyncio.sleep(0.5)
+                assert ap.imu_received - n0 > 50
+                assert ap.imu_rejected == 0
             finally:
                 await ap.close()
         finally:
@@ -1762,6 +1912,40 @@ def test_doctor_warns_when_a_udp_link_runs_without_signing(tmp_path: Path) -> No
     signed = signing_check("autopilot", make_settings("udpin:127.0.0.1:0", signing_key_file=str(key_file)))
     assert signed is not None and signed[1] == "ok"
     assert signing_check("autopilot", make_settings("/dev/ttyACM0")) is None
+
+
+def test_doctor_warns_when_highres_imu_does_not_stream_and_skips_the_check_when_it_is_not_used() -> None:
+    import struct
+
+    from drivers.mavlink.factory import doctor_checks
+
+    async def body() -> None:
+        # given a PX4 that answers everything but streams no HIGHRES_IMU (a link not in Onboard mode)
+        peer = FakePx4()
+        peer.version = 0x010E03FF
+        peer.params["COM_OF_LOSS_T"] = (1.0, mavlink.MAV_PARAM_TYPE_REAL32)
+        peer.params["COM_OBL_RC_ACT"] = (struct.unpack("<f", struct.pack("<i", 0))[0], 6)
+        await peer.start()
+        try:
+            url = f"udpout:127.0.0.1:{peer.port}"
+            # when the doctor runs with the default imu_rate_hz, and with 0 (not used)
+            used = await asyncio.to_thread(doctor_checks, "autopilot", make_settings(url), None)
+            unused = await asyncio.to_thread(
+                doctor_checks, "autopilot", make_settings(url, imu_rate_hz=0.0), None
+            )
+        finally:
+            await peer.stop()
+        # then the first warns, naming the fallback and the two fixes; the second has no IMU line
+        (imu,) = [c for c in used if c[0] == "autopilot HIGHRES_IMU"]
+        assert imu[1] == "warn" and "mocap-only velocity" in imu[2]
+        assert "MAV_x_MODE" in imu[3] and "devices.autopilot.imu_rate_hz: 0" in imu[3]
+        assert not [c for c in unused if c[0] == "autopilot HIGHRES_IMU"]
+        # and the doctor asked for no stream rate (read only)
+        assert not [
+            c for c in peer.of_type("COMMAND_LONG") if c.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+        ]
+
+    run(body())
 
 
 def test_a_spoofed_command_ack_or_timesync_request_is_dropped() -> None:

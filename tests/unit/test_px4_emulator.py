@@ -1677,3 +1677,97 @@ def test_world_plant_reports_what_the_worlds_truth_and_attitude_say() -> None:
     assert s.thrust_n == truth.thrust_n and s.landed == truth.on_ground
     assert s.euler_rad == pytest.approx(tuple(euler)) and s.body_rate_rad_s == pytest.approx(tuple(rates))
     assert s.body_rate_rad_s[0] > 0.2  # the command reached the world
+
+
+# ---- HIGHRES_IMU -------------------------------------------------------------------------------------
+
+IMU_BIAS_FLU = (1.0, 2.0, 0.0)
+"""A calibration bias [m/s^2, body FLU] large enough to tell each axis's sign on the wire."""
+
+
+def _imu_world(enabled: bool = True) -> Any:
+    """The world hovering, its accelerometer noise-free with :data:`IMU_BIAS_FLU` (or off)."""
+    from drivers.sim.params import SimParams
+    from drivers.sim.world import World
+
+    sim = {
+        "autopilot": {"start": "air_offboard"},
+        "imu": {"enabled": enabled, "noise_m_s2": 0.0, "bias_m_s2": list(IMU_BIAS_FLU)},
+    }
+    return World(SimParams.from_mapping(sim, "test"), 0, URDF)
+
+
+def test_with_a_world_highres_imu_streams_its_accelerometer_in_frd_at_the_requested_rate() -> None:
+    async def main() -> None:
+        # Given the world hovering (PX4 holding it in POSCTL) with a biased, noise-free accelerometer,
+        world = _imu_world()
+        emulator = Px4Emulator(MonotonicClock(), world, start_armed=True)
+        await emulator.start()
+        peer = await connect(emulator)
+        try:
+            # when the driver asks for HIGHRES_IMU at 250 Hz (4000 us; PX4's onboard default is 50 Hz),
+            ack = await peer.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HIGHRES_IMU, 4000)
+            assert ack.result == mav.MAV_RESULT_ACCEPTED
+            t0 = asyncio.get_running_loop().time()
+            await asyncio.sleep(0.3)
+            msgs = peer.of_type("HIGHRES_IMU", since=t0)
+            force_flu = world.uam_specific_force()
+            # then about 75 arrive in 0.3 s (well above the 15 of the default rate),
+            assert len(msgs) >= 40
+            # time_usec counts on the emulator's boot clock in steps of the period (median 4000 us),
+            stamps = [m.time_usec for m in msgs]
+            gaps = sorted(b - a for a, b in itertools.pairwise(stamps))
+            assert 3000 <= gaps[len(gaps) // 2] <= 5000
+            assert 0 < stamps[-1] / 1e6 <= asyncio.get_running_loop().time() - t0 + 10.0
+            # each flags accel and gyro as updated (as PX4's stream does),
+            assert {m.fields_updated for m in msgs} == {0b111111}
+            # and the accel is the world's specific force in body FRD: +x, -y (the +2 bias left), -z (the
+            # hover's +g up); the gyro is the body rates flown (hovering: near 0)
+            last = msgs[-1]
+            assert force_flu is not None
+            assert (last.xacc, last.yacc, last.zacc) == pytest.approx(body_flu_frd(force_flu), abs=0.2)
+            assert last.yacc == pytest.approx(-2.0, abs=0.2) and last.zacc == pytest.approx(-9.8, abs=0.5)
+            assert max(abs(last.xgyro), abs(last.ygyro), abs(last.zgyro)) < 0.5
+        finally:
+            await emulator.stop()
+            assert peer.transport is not None
+            peer.transport.close()
+
+    asyncio.run(main())
+
+
+def test_with_a_world_whose_imu_is_off_no_highres_imu_is_sent() -> None:
+    async def main() -> None:
+        # Given a world with sim.imu.enabled false,
+        emulator = Px4Emulator(MonotonicClock(), _imu_world(enabled=False), start_armed=True)
+        await emulator.start()
+        peer = await connect(emulator)
+        try:
+            # when HIGHRES_IMU is asked for at 250 Hz and once by REQUEST_MESSAGE,
+            ack = await peer.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HIGHRES_IMU, 4000)
+            assert ack.result == mav.MAV_RESULT_ACCEPTED
+            once = await peer.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HIGHRES_IMU)
+            await asyncio.sleep(0.2)
+            # then none comes (there is nothing to report) and the request is DENIED, as PX4 denies a
+            # stream with nothing to send [RX]; the other streams flow
+            assert peer.of_type("HIGHRES_IMU") == [] and once.result == mav.MAV_RESULT_DENIED
+            assert peer.of_type("ATTITUDE")
+        finally:
+            await emulator.stop()
+            assert peer.transport is not None
+            peer.transport.close()
+
+    asyncio.run(main())
+
+
+def test_point_mass_highres_imu_is_the_thrust_over_the_mass_in_the_air_and_g_on_the_ground() -> None:
+    async def body(emulator: Px4Emulator, peer: Peer, clock: Any) -> None:
+        # Given the point mass hovering at its hover thrust, when HIGHRES_IMU arrives at its default rate,
+        msg = await peer.wait_for("HIGHRES_IMU")
+        # then its accel is the thrust over the mass along body z: -g on FRD z, nothing on x and y.
+        assert (msg.xacc, msg.yacc, msg.zacc) == pytest.approx((0.0, 0.0, -9.81), abs=1e-4)
+
+    run(body)
+    # and a point mass resting level on the ground reads the ground's push, g up, too
+    plant = PointMassPlant(2.5, (0.0, 0.0, 0.0))
+    assert plant.specific_force() == pytest.approx((0.0, 0.0, 9.81))
