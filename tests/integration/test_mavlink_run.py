@@ -106,6 +106,11 @@ def test_daemon_on_the_emulator_streams_takes_offboard_survives_a_link_loss_and_
             assert rate > RATE_SANITY_FRACTION * params.control_hz
             last = emu.last_setpoint
             assert last is not None and last.kind == "body_rate" and last.thrust_normalized is not None
+            # and PX4's accelerometer (HIGHRES_IMU, asked at 250 Hz) reaches the daemon's attitude reading
+            # (the world's sim.imu is on: hovering, about g up in body FLU)
+            att = ap.latest_attitude()
+            assert ap.imu_received > 100 and att is not None and att.specific_force_m_s2 is not None
+            assert 7.0 < att.specific_force_m_s2[2] < 13.0
 
             # when the operator asks for OFFBOARD, PX4 accepts it (the stream is alive)
             reply = await daemon.handle_command("offboard", {})
