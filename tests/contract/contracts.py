@@ -39,9 +39,24 @@ async def servo_bus_contract(bus: Any, n_joints: int, clock: Any, tolerance_rad:
     assert bus.health().state is not HealthState.OK
 
 
-async def autopilot_contract(ap: Any, clock: Any) -> None:
+ACCEL_RANGE_M_S2 = 16.0 * 9.80665
+"""No accelerometer reading beyond 16 g (the full scale of the autopilot's accelerometer) is a reading."""
+
+
+def _check_specific_force(a: Any) -> None:
+    """``specific_force_m_s2`` is None (none recent) or three finite floats [m/s^2] within the range."""
+    f = a.specific_force_m_s2
+    if f is None:
+        return
+    assert isinstance(f, tuple) and len(f) == 3 and all(isinstance(c, float) for c in f), f
+    assert all(math.isfinite(c) for c in f) and math.hypot(*f) <= ACCEL_RANGE_M_S2, f
+
+
+async def autopilot_contract(ap: Any, clock: Any, expect_specific_force: bool = False) -> None:
     """open -> attitude readings that advance; setpoints accepted; status says connected; an unknown
-    command is refused as unsupported without raising; close twice."""
+    command is refused as unsupported without raising; close twice. Every reading's specific force is
+    None or three finite floats within 16 g; with ``expect_specific_force`` (an autopilot that streams
+    its accelerometer) one arrives within a second."""
     await ap.open()
     a = ap.latest_attitude()
     for _ in range(100):  # a wire link may need a moment for its first message
@@ -58,6 +73,16 @@ async def autopilot_contract(ap: Any, clock: Any) -> None:
     await clock.sleep_until(clock.now() + 0.1)
     b = ap.latest_attitude()
     assert b is not None and b.stamp_s > a.stamp_s
+    _check_specific_force(a)
+    _check_specific_force(b)
+    if expect_specific_force:
+        for _ in range(100):
+            if b.specific_force_m_s2 is not None:
+                break
+            await clock.sleep_until(clock.now() + 0.01)
+            b = ap.latest_attitude()
+        assert b.specific_force_m_s2 is not None, "no specific force within 1 s"
+        _check_specific_force(b)
     assert ap.health().state is HealthState.OK
     status = ap.status()
     assert isinstance(status, AutopilotStatus) and status.connected

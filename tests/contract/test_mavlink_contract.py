@@ -55,7 +55,8 @@ def test_autopilot_contract_on_the_px4_emulator(direction: str, vehicle: str) ->
         await emu.start()
         try:
             ap = make_driver(emu.url_for_driver(), clock)
-            await autopilot_contract(ap, clock)
+            # (the emulator streams its accelerometer, HIGHRES_IMU, on either vehicle)
+            await autopilot_contract(ap, clock, expect_specific_force=True)
             # and the link really carried the stream: the emulator counted the contract's 25 setpoints
             assert emu.setpoints_received >= 25
         finally:

@@ -1531,6 +1531,31 @@ def test_connection_strings_parse(url: str, endpoint: object) -> None:
     assert make_settings(url).endpoint == endpoint
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [
+        ("imu_rate_hz", -1.0, "[0, 1000]"),
+        ("imu_rate_hz", 2000.0, "[0, 1000]"),
+        ("imu_rate_hz", "fast", "[0, 1000]"),
+        ("imu_max_age_s", 0.0, "(0, 1]"),
+        ("imu_max_age_s", 5.0, "(0, 1]"),
+        ("imu_max_age_s", math.nan, "(0, 1]"),
+    ],
+)
+def test_imu_settings_out_of_bounds_are_refused_naming_the_key(key: str, value: Any, expected: str) -> None:
+    # given a HIGHRES_IMU rate or age outside its bounds; then the error names the key and the range
+    with pytest.raises(ConfigError) as err:
+        make_settings("udpin:0.0.0.0:14540", **{key: value})
+    (problem,) = err.value.problems
+    assert problem.startswith(f"devices.autopilot.{key}: found ") and expected in problem
+
+
+def test_imu_settings_default_to_250_hz_and_20_ms_and_0_turns_the_stream_off() -> None:
+    s = make_settings("udpin:0.0.0.0:14540")
+    assert (s.imu_rate_hz, s.imu_max_age_s) == (250.0, 0.02)
+    assert make_settings("udpin:0.0.0.0:14540", imu_rate_hz=0).imu_rate_hz == 0.0
+
+
 def test_every_settings_problem_is_reported_at_once_with_its_key_path(tmp_path: Path) -> None:
     bad_key = tmp_path / "short.key"
     bad_key.write_text("abcd")
