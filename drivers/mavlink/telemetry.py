@@ -54,9 +54,10 @@ _STANDARD_GRAVITY_M_S2 = 9.80665
 """g0 [m/s^2] (ISO 80000-3): the unit of accelerometer ranges."""
 
 ACCEL_LIMIT_M_S2 = 16.0 * _STANDARD_GRAVITY_M_S2
-"""Largest specific force magnitude a HIGHRES_IMU may report [m/s^2]: 16 g, the accelerometer full scale
+"""Largest specific force a HIGHRES_IMU may report on any axis [m/s^2]: 16 g, the accelerometer full scale
 PX4's IMU drivers configure on Pixhawk-class boards (the InvenSense drivers' ACCEL_FS_SEL_16G,
-``src/drivers/imu/invensense/``). A larger value cannot be a measurement: a corrupt or foreign packet."""
+``src/drivers/imu/invensense/``; the range is per axis). A larger value cannot be a measurement: a
+corrupt or foreign packet."""
 
 _ACCEL_UPDATED = (
     mavlink.HIGHRES_IMU_UPDATED_XACC | mavlink.HIGHRES_IMU_UPDATED_YACC | mavlink.HIGHRES_IMU_UPDATED_ZACC
@@ -126,20 +127,20 @@ class TelemetryIntake:
         current attitude reading the new one (as ATTITUDE_TARGET's thrust). Ignored when ``imu_rate_hz``
         is 0 (not used), and when ``fields_updated`` is set but lacks the accel bits (no new accel in
         this message; 0, as a sender that does not fill it sends, is taken as new). A non-finite value
-        or one beyond :data:`ACCEL_LIMIT_M_S2` is counted (``imu_rejected``, ``telemetry_invalid``),
-        logged at most once per PROBLEM_LOG_INTERVAL_S, and not used."""
+        or one beyond :data:`ACCEL_LIMIT_M_S2` on an axis is counted (``imu_rejected``,
+        ``telemetry_invalid``), logged at most once per PROBLEM_LOG_INTERVAL_S, and not used."""
         if self.settings.imu_rate_hz <= 0.0:
             return
         updated = int(msg.fields_updated)
         if updated and updated & _ACCEL_UPDATED != _ACCEL_UPDATED:
             return
         a = (float(msg.xacc), float(msg.yacc), float(msg.zacc))
-        if not _finite(*a) or math.hypot(*a) > ACCEL_LIMIT_M_S2:
+        if not _finite(*a) or max(abs(a[0]), abs(a[1]), abs(a[2])) > ACCEL_LIMIT_M_S2:
             self.telemetry_invalid += 1
             self.imu_rejected += 1
             self._problem(
                 "autopilot_imu_rejected",
-                reason=f"specific force not finite or beyond {ACCEL_LIMIT_M_S2:.0f} m/s^2 (16 g)",
+                reason=f"specific force not finite or beyond {ACCEL_LIMIT_M_S2:.0f} m/s^2 (16 g) on an axis",
                 xyz_frd_m_s2=a,
                 count=self.imu_rejected,
             )

@@ -40,7 +40,7 @@ async def servo_bus_contract(bus: Any, n_joints: int, clock: Any, tolerance_rad:
 
 
 ACCEL_RANGE_M_S2 = 16.0 * 9.80665
-"""No accelerometer reading beyond 16 g (the full scale of the autopilot's accelerometer) is a reading."""
+"""No accelerometer reading beyond 16 g on an axis (the full scale of the autopilot's accelerometer)."""
 
 
 def _check_specific_force(a: Any) -> None:
@@ -49,7 +49,7 @@ def _check_specific_force(a: Any) -> None:
     if f is None:
         return
     assert isinstance(f, tuple) and len(f) == 3 and all(isinstance(c, float) for c in f), f
-    assert all(math.isfinite(c) for c in f) and math.hypot(*f) <= ACCEL_RANGE_M_S2, f
+    assert all(math.isfinite(c) and abs(c) <= ACCEL_RANGE_M_S2 for c in f), f
 
 
 async def autopilot_contract(ap: Any, clock: Any, expect_specific_force: bool = False) -> None:

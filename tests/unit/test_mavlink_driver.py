@@ -569,10 +569,14 @@ def test_highres_imu_not_finite_or_beyond_16_g_is_rejected_counted_logged_and_th
             assert ap.telemetry_invalid == 3 and ap.statistics()["imu_rejected"] == 3
             assert specific_force(ap) == pytest.approx((0.0, 0.0, 9.81))
             assert [e["event"] for e in logs].count("autopilot_imu_rejected") == 1
-            # and 15.9 g is a measurement (inside the sensor's 16 g range)
+            # and 15.9 g is a measurement (inside the sensor's 16 g range), as is 12 g on two axes (17 g in
+            # all: the range is per axis)
             peer.send(highres_imu(peer, (0.0, 0.0, -15.9 * 9.80665)))
             await until(lambda: ap.imu_received == 2, what="the large good sample")
             assert specific_force(ap) == pytest.approx((0.0, 0.0, 15.9 * 9.80665))
+            peer.send(highres_imu(peer, (12.0 * 9.80665, 0.0, -12.0 * 9.80665)))
+            await until(lambda: ap.imu_received == 3, what="the two-axis sample")
+            assert ap.imu_rejected == 3
 
     run(body())
 
