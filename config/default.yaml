@@ -68,7 +68,7 @@ detector:                          # eq. (16): Kalman filter over the detection 
   threshold_n_s: 7.5               # f_dot threshold (Table II's 7.50, read as N/s: method.md item 12)
   trigger: decrease                # what meets the threshold: decrease (not eq. (16) as printed: -(f^ . f_dot^)/||f^||, the rate at which the force's norm falls) | norm (eq. (16): ||f_dot^||, a rising force fires it too). decrease: same t_e as norm on the standard plug pull (delay 59-63 ms vs 59-62 ms, seeds 0-9) and no detection before the release on a hard pull (norm: 10 of 10 seeds fire 7.1-7.4 s early, mid-pull): bench/table3.py
   measurement_noise_n: 0.2         # R = this^2: std of the detection observer's force in hover
-  rate_process_noise_n2_s3: 20.0   # spectral density of the white noise driving the force rate, tuned on the simulated mission (docs/method.md "Detection delay", bench/detection.py): 20 detects ~6 ms sooner than 10 (seeds 0-1: 52 ms vs 56-60 ms) with the 60 s hover's largest trigger statistic 2x under the threshold (seed 0: 3.8 N/s; 10: 2.7 N/s); 40 / 80 gain 4-8 ms more for a 1.7x / 1.6x margin
+  rate_process_noise_n2_s3: 30.0   # spectral density of the white noise driving the force rate, tuned on the simulated mission with the accelerometer-aided detection velocity (docs/method.md "Detection delay", bench/detection.py): seeds 0-9, q 30 detects 30-37 ms after the release with the 60 s hover's largest statistic 3.8 N/s (2.0x under the threshold); q 20: 34-41 ms (2.3x); q 40: 29-35 ms (1.8x). With detection_velocity.source mocap use 20 (54-58 ms, 2.1x)
   rearm_below_n_s: 3.75            # the detector (re-)arms once the rate norm has stayed below this ...
   arm_after_quiet_s: 1.0           # ... for this long in nominal: at start-up (observers settling) and after a detection
 
@@ -109,6 +109,16 @@ mocap_filter:                      # constant-velocity Kalman filter on the moca
   max_accel_m_s2: 20.0             # and for an acceleration this large over the interval [m/s^2] (~2 g; what widens the gate after lost frames)
   reacquire_frames: 6              # this many consecutive poses consistent with each other (not with the filter: Motive re-solved the body), or the first ones at start / after a gap, (re-)initialise the filter; setpoints are withheld meanwhile (6 frames: 50 ms at 120 Hz)
   reinit_after_s: 0.1              # a pose captured longer than this after the last accepted one starts a re-initialisation (a lost stream, a stalled daemon) instead of an update [s] (= safety.mocap_timeout_s)
+
+detection_velocity:                # the velocity the detection observer (nu 0.20) turns into the force the detector (16) tests (teleopd/estimation/aided_velocity.py)
+  source: imu_aided                # imu_aided: mocap positions fused with the autopilot's accelerometer (PX4 HIGHRES_IMU), a tick without a reading degrades to mocap only | mocap: the control's mocap-filter velocity (the paper's "navigation using OptiTrack"). The control law always flies the mocap filter's
+  accel_noise_m_s2: 0.35           # std of the accelerometer's noise after PX4's low-pass (vibration) [m/s^2]: PX4's default EKF2_ACC_NOISE; measure yours in hover (PX4 vehicle_imu_status.var_accel, or the recording's /uam/state.specific_force_m_s2); larger: a smoother, later velocity
+  accel_noise_corner_hz: 30.0      # that noise's corner [Hz] (PX4 IMU_ACCEL_CUTOFF, default 30): with the std it sets the noise density std^2 / (pi f_c)
+  bias_drift_m_s2: 0.03            # how far the accelerometer's bias (in W: tilt errors, calibration) may wander in 1 s [m/s^2]; its random walk density is this^2 per s
+  initial_bias_m_s2: 0.3           # std of that bias when the filter starts [m/s^2] (a calibrated Pixhawk: a few 0.01, a tilted mount more)
+  reset_innovation_m: 0.02         # a mocap position this far from the aided prediction [m] restarts the aided filter from the mocap filter's estimate (detection_velocity_reset on /events); the mocap gate already refused outliers (~9 mm at 120 Hz)
+  max_inputs: 64                   # accelerometer inputs kept between two mocap positions (one per control tick: 256 ms at 250 Hz); older ones are folded in (a mocap outage)
+  max_reading_age_s: 0.02          # an accelerometer reading older than this is not used [s] (5 control ticks)
 
 safety:
   mocap_timeout_s: 0.1             # a pose older than this is stale: no setpoint is sent

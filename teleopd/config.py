@@ -36,6 +36,8 @@ FORCE_COMPENSATIONS = ("keep", "zero", "rebase")
 """recovery.force_compensation: what the control observer compensates from the detection instant on."""
 DETECTOR_TRIGGERS = ("norm", "decrease")
 """detector.trigger: eq. (16)'s rate norm, or only the rate component that reduces the force's norm."""
+VELOCITY_SOURCES = ("imu_aided", "mocap")
+"""detection_velocity.source: the accelerometer-aided velocity or the mocap filter's (aided_velocity)."""
 CONTROL_SYNC_SOURCES = ("none", "mocap")
 """What the control task's deadlines may be phase-locked to (rates.control_sync)."""
 DRIVERS = {
@@ -470,6 +472,19 @@ SCHEMA = Section(
                 "max_accel_m_s2": number(positive=True, max=1000.0, unit="m/s^2"),
                 "reacquire_frames": integer(positive=True, max=1000, unit="frames"),
                 "reinit_after_s": number(positive=True, max=60.0, unit="s"),
+            }
+        ),
+        "detection_velocity": Section(
+            {
+                "source": choice(VELOCITY_SOURCES),
+                # a vehicle whose filtered accelerometer is noisier than ~5 g needs its mount fixed first
+                "accel_noise_m_s2": number(positive=True, max=50.0, unit="m/s^2"),
+                "accel_noise_corner_hz": number(positive=True, max=10_000.0, unit="Hz"),
+                "bias_drift_m_s2": number(positive=True, max=10.0, unit="m/s^2"),
+                "initial_bias_m_s2": number(positive=True, max=20.0, unit="m/s^2"),
+                "reset_innovation_m": number(positive=True, max=10.0, unit="m"),
+                "max_inputs": integer(positive=True, max=100_000, unit="inputs"),
+                "max_reading_age_s": number(positive=True, max=10.0, unit="s"),
             }
         ),
         "safety": Section(

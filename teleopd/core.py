@@ -132,7 +132,8 @@ class ControlInputs:
     the operator's requested yaw (rate-limited here). ``steering``: the autopilot flies teleopd's
     setpoints (armed, OFFBOARD under them); False while a pilot or an autopilot mode flies the vehicle
     (see :meth:`ControlCore.step`). ``thrust_flown_normalized``: the collective thrust in [0, 1] the
-    autopilot reports flying now (NaN: not reported).
+    autopilot reports flying now (NaN: not reported). ``v_detect_m_s``: the detection observer's own
+    velocity (below).
     """
 
     t_s: float
@@ -147,6 +148,9 @@ class ControlInputs:
     yaw_cmd_rad: float
     steering: bool = True
     thrust_flown_normalized: float = math.nan
+    v_detect_m_s: FloatArray | None = None
+    """The detection observer's velocity in W [m/s] (the accelerometer-aided one,
+    teleopd.estimation.aided_velocity); None or not finite: ``v_m_s``, as for the control observer."""
 
 
 @fast_frozen_init
@@ -394,14 +398,22 @@ class ControlCore:
         )
 
     def _observe(
-        self, v_l: list[float], thrust_n: float, roll: float, pitch: float, yaw: float, dt_s: float
+        self,
+        v_l: list[float],
+        v_d_l: list[float],
+        thrust_n: float,
+        roll: float,
+        pitch: float,
+        yaw: float,
+        dt_s: float,
     ) -> bool:
-        """Step both observers (10) on the thrust ``thrust_n`` [N] applied with the measured attitude,
-        bridging a short gap or re-initialising after a long one. Returns True when they re-initialised."""
+        """Step both observers (10) on the thrust ``thrust_n`` [N] applied with the measured attitude (the
+        control observer on the velocity ``v_l``, the detection observer on ``v_d_l``), bridging a short
+        gap or re-initialising after a long one. Returns True when they re-initialised."""
         p = self.params
         gap, self._gap_s = self._gap_s, 0.0
         if gap > p.observer_gap_reinit_after_s:
-            self._reinit_observers(v_l)
+            self._reinit_observers(v_l, v_d_l)
             self.observer_reinits += 1
             return True
         if gap > 0.0:  # bridge: the next step integrates over the whole gap (force_observer_step)
@@ -409,17 +421,18 @@ class ControlCore:
             self._obs_d = (*self._obs_d[:3], gap)
         u_c = applied_thrust_vector_floats(thrust_n, roll, pitch, yaw)
         self._obs_c, f_c = _observer_step(self._obs_c, v_l, u_c, p.observer_control, dt_s)
-        self._obs_d, f_d = _observer_step(self._obs_d, v_l, u_c, p.observer_detection, dt_s)
+        self._obs_d, f_d = _observer_step(self._obs_d, v_d_l, u_c, p.observer_detection, dt_s)
         self._f_c_t, self._f_d_t = f_c, f_d
         self._f_c, self._f_d = np.array(f_c), np.array(f_d)
         return False
 
-    def _reinit_observers(self, v_l: list[float]) -> None:
-        """Both observers restart at the velocity ``v_l`` keeping their estimates; the detector restarts
-        from the detection estimate with a zero rate and is disarmed until its quiet time has passed."""
+    def _reinit_observers(self, v_l: list[float], v_d_l: list[float]) -> None:
+        """Both observers restart at their velocities (``v_l``, ``v_d_l``) keeping their estimates; the
+        detector restarts from the detection estimate with a zero rate and is disarmed until its quiet
+        time has passed."""
         p = self.params
         self._obs_c = _observer_reinit(v_l, self._f_c_t, p.observer_control)
-        self._obs_d = _observer_reinit(v_l, self._f_d_t, p.observer_detection)
+        self._obs_d = _observer_reinit(v_d_l, self._f_d_t, p.observer_detection)
         self._gap_s = 0.0
         self._detector.reset(self._f_d)
         self._phase = phase_disarm(self._phase)
@@ -438,6 +451,11 @@ class ControlCore:
             v_l = float_list(x.v_m_s)
             e_l = float_list(x.euler_rad)
             valid = _finite_lists(p_l, v_l, e_l)
+            v_d_l = v_l
+            if x.v_detect_m_s is not None:
+                v_d = float_list(x.v_detect_m_s)
+                if _finite_lists(v_d):
+                    v_d_l = v_d
         steering = x.steering
         took_over = steering and not self._steering and valid
         if valid:
@@ -451,8 +469,9 @@ class ControlCore:
             if took_over:
                 # The take-over: the period that ends now was flown by the autopilot (its thrust when it
                 # reports one); then restart the observers and the detector on what the vehicle does.
-                self._observe(v_l, flown_n if flown_n is not None else self._thrust_n, roll, pitch, yaw, dt_s)
-                self._reinit_observers(v_l)
+                thrust_n = flown_n if flown_n is not None else self._thrust_n
+                self._observe(v_l, v_d_l, thrust_n, roll, pitch, yaw, dt_s)
+                self._reinit_observers(v_l, v_d_l)
                 self.takeovers += 1
                 if math.isfinite(p.takeover_brake_accel_m_s2):
                     c0, c1, c2 = float_list(bounded_entry_velocity(x.v_m_s, p.phase.max_entry_speed_m_s))
@@ -461,7 +480,7 @@ class ControlCore:
             elif steering or flown_n is not None:
                 # Steered: the thrust teleopd commanded. Not steered: the thrust the autopilot flies.
                 applied_n = self._thrust_n if steering or flown_n is None else flown_n
-                reinit = self._observe(v_l, applied_n, roll, pitch, yaw, dt_s)
+                reinit = self._observe(v_l, v_d_l, applied_n, roll, pitch, yaw, dt_s)
                 f_d = self._f_d_t
                 det = self._detector.update_floats(f_d[0], f_d[1], f_d[2], dt_s)
                 if reinit:

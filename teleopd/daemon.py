@@ -63,6 +63,15 @@ import structlog
 from teleopd.control.uam import wrap_angle_rad
 from teleopd.core import ControlCore, ControlInputs, ControlOutputs, HapticCore, HapticInputs
 from teleopd.errors import TeleopdError
+from teleopd.estimation.aided_velocity import (
+    AidedState,
+    aided_init,
+    aided_input,
+    aided_predict,
+    aided_start,
+    aided_update,
+    imu_acceleration_w,
+)
 from teleopd.estimation.mocap_filter import (
     MocapCheck,
     MocapTrack,
@@ -76,6 +85,7 @@ from teleopd.messages import (
     AUTOPILOT_COMMANDS,
     COMMAND_TIMEOUT_S,
     CONTROL_COMMANDS,
+    AttitudeReading,
     AttitudeSetpoint,
     CommandOutcome,
     DeviceHealth,
@@ -238,6 +248,10 @@ class Daemon:
         self._haptic_box = _HapticMailbox()
         self._control_box = _ControlMailbox()
         self._track: MocapTrack = mocap_track_init()
+        self._aided: AidedState = aided_init()
+        """The detection observer's accelerometer-aided velocity (``detection_velocity``)."""
+        self.detection_velocity_resets = 0
+        """Restarts of the aided velocity on a position far from its prediction (not counting starts)."""
         self._mocap_rejected = 0
         """Poses not applied to the filter: invalid (tracking lost, non-finite), old, or implausible."""
         self.mocap_poses_implausible = 0
@@ -569,11 +583,55 @@ class Daemon:
                     continue  # judged once here: EKF2 never sees it either
                 send_to_autopilot(pose)  # EKF2's external vision
                 if verdict is MocapVerdict.ACCEPTED or verdict is MocapVerdict.REACQUIRED:
+                    self._aid_pose(pose, verdict is MocapVerdict.REACQUIRED)
                     self._mocap_arrival_s = self.clock.now()
                     if verdict is MocapVerdict.REACQUIRED:
                         self._mocap_reacquired(pose, check)
                     if synced:
                         self.scheduler.reference_arrived("control")  # a control tick may wait for it
+
+    def _aid_pose(self, pose: MocapPose, reacquired: bool) -> None:
+        """A pose the mocap track took, for the aided velocity: applied; or the aided filter (re)started on
+        the track's estimate (at the start, after a re-acquisition, on a position far from its own
+        prediction: ``detection_velocity_reset`` on /events, rate-limited)."""
+        params = self.p.detection_velocity
+        if params is None:
+            return
+        why = "start"
+        if not reacquired:
+            self._aided, why = aided_update(self._aided, pose.stamp_s, pose.position_m, params)
+        if not why or why == "old":
+            return
+        f = self._track.filter
+        if f.stamp_s is None:
+            return
+        if why == "innovation":
+            self.detection_velocity_resets += 1
+            self._limited_event(
+                "detection_velocity_reset",
+                f"the accelerometer-aided velocity disagreed with a mocap pose by more than "
+                f"{params.reset_innovation_m} m: restarted from the mocap estimate",
+                False,
+                resets=self.detection_velocity_resets,
+                hint=(
+                    "an accelerometer reading far off (vibration, a bad IMU stream) or a bias the filter "
+                    "cannot follow; detection_velocity.accel_noise_m_s2 / bias_drift_m_s2, or source: mocap"
+                ),
+            )
+        self._aided = aided_start(self._aided, f.stamp_s, f.p_m, f.v_m_s, f.p00, f.p11, params)
+
+    def _detection_velocity(self, att: AttitudeReading | None, now: float) -> FloatArray | None:
+        """The aided velocity at ``now`` after holding this tick's accelerometer reading (None: not
+        configured or not started yet; the core then uses the mocap velocity)."""
+        params = self.p.detection_velocity
+        if params is None:
+            return None
+        accel = None
+        if att is not None and now - att.stamp_s <= params.max_reading_age_s:
+            accel = imu_acceleration_w(att.specific_force_m_s2, att.euler_rad, params.gravity_m_s2)
+        self._aided = aided_input(self._aided, now, accel, params)
+        predicted = aided_predict(self._aided, now)
+        return None if predicted is None else predicted[1]
 
     def _pose_refused(self, pose: MocapPose, check: MocapCheck) -> None:
         """A pose the filter did not take: counted, logged and put on /events (rate-limited)."""
@@ -786,6 +844,7 @@ class Daemon:
         track = self._track
         mocap_ok = is_fresh(track.filter.stamp_s, now, sp.mocap_timeout_s) and not track.reacquiring
         p_m, v_m_s = mocap_filter_predict(track.filter, now)
+        v_detect = self._detection_velocity(att, now)
         euler = att.euler_rad if att is not None else np.zeros(3)
         hb = self._haptic_box
         haptic_ok = is_fresh(hb.stamp_s, now, sp.haptic_timeout_s)
@@ -831,6 +890,7 @@ class Daemon:
                 yaw_cmd_rad=self._yaw_cmd_rad if self._yaw_cmd_rad is not None else float(euler[2]),
                 steering=steering,
                 thrust_flown_normalized=att.thrust_normalized if att is not None else math.nan,
+                v_detect_m_s=v_detect,
             ),
             dt,
         )
@@ -871,6 +931,8 @@ class Daemon:
             mocap_ok,
             att_ok,
             att.thrust_normalized if att is not None else math.nan,
+            v_detect,
+            att.specific_force_m_s2 if att is not None else None,
         )
         if self._watchdog_period_s is not None and now >= self._next_watchdog_s:
             # Fed only here: a control loop that stops ticking stops feeding it (systemd restarts us).
@@ -1039,6 +1101,8 @@ class Daemon:
         state_valid: bool,
         attitude_valid: bool,
         thrust_flown: float,
+        v_detect_m_s: FloatArray | None,
+        specific_force_m_s2: tuple[float, float, float] | None,
     ) -> None:
         rec = self.rec
         rec.offer_nowait(
@@ -1052,6 +1116,8 @@ class Daemon:
                 "state_valid": state_valid,
                 "attitude_valid": attitude_valid,
                 "thrust_flown_normalized": thrust_flown,
+                "v_detect_m_s": v_detect_m_s,
+                "specific_force_m_s2": specific_force_m_s2,
             },
         )
         rec.offer_nowait(

@@ -3,8 +3,10 @@
 For each control tick of the recording, the inputs the control task consumed are rebuilt from
 the recorded topics:
 
-* ``/uam/state``: p, v and attitude as the controller saw them at that tick, whether they were fresh, and
-  the thrust the autopilot reported flying;
+* ``/uam/state``: p, v and attitude as the controller saw them at that tick, whether they were fresh, the
+  thrust the autopilot reported flying and the detection observer's own velocity (``v_detect_m_s``, the
+  accelerometer-aided one, when recorded: so ``--set detection_velocity...`` does not re-run the aided
+  filter, whose mocap and accelerometer inputs are not all recorded);
 * ``/uam/command.thrust_n`` of the *previous* tick: the thrust being applied during this one
   (the first tick applies the nominal weight, as the core does), so with the measured attitude
   the applied thrust vector u_c of eq. (10);
@@ -175,6 +177,9 @@ def replay(run: Run, overrides: Sequence[str] = ()) -> ReplayResult:
                 yaw_cmd_rad=float(euler[2]),
                 steering=not refs[k].get("following_vehicle", False),
                 thrust_flown_normalized=float(flown) if isinstance(flown, int | float) else math.nan,
+                v_detect_m_s=None
+                if st.get("v_detect_m_s") is None
+                else _vec(st, "v_detect_m_s", "/uam/state"),
             ),
             dt,
         )

@@ -5,6 +5,7 @@ This is the only module of ``teleopd`` that imports ``drivers``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ from teleopd.control.uam import (
 )
 from teleopd.core import ControlParams, HapticParams
 from teleopd.errors import ConfigError
+from teleopd.estimation.aided_velocity import AidedVelocityParams
 from teleopd.estimation.detector import DetectorParams
 from teleopd.estimation.force_observer import ForceObserverParams
 from teleopd.estimation.mocap_filter import MocapFilterParams
@@ -94,6 +96,8 @@ class RuntimeParams:
     control: ControlParams
     haptic: HapticParams
     mocap_filter: MocapFilterParams
+    detection_velocity: AidedVelocityParams | None
+    """The detection observer's accelerometer-aided velocity; None: ``detection_velocity.source: mocap``."""
     model: HapticArmModel
     haptic_urdf: Path
     base_hz: int
@@ -122,6 +126,25 @@ class RuntimeParams:
     device_settings: Mapping[str, Any]
     """Per device on a real driver (dynamixel, mavlink, natnet): its settings as that driver's
     ``factory.parse_settings`` built them from ``devices.<name>`` (sim and mock devices have none)."""
+
+
+def _detection_velocity(v: Any, gravity_m_s2: float) -> AidedVelocityParams | None:
+    """``detection_velocity`` as the aided filter's params (None for ``source: mocap``)."""
+    dv = v["detection_velocity"]
+    if dv["source"] == "mocap":
+        return None
+    return AidedVelocityParams(
+        position_noise_m=v["mocap_filter"]["position_noise_m"],
+        # std sigma through a first-order low-pass at f_c: low-frequency density sigma^2 / (pi f_c)
+        accel_psd_m2_s3=dv["accel_noise_m_s2"] ** 2 / (math.pi * dv["accel_noise_corner_hz"]),
+        bias_psd_m2_s5=dv["bias_drift_m_s2"] ** 2,
+        unaided_psd_m2_s3=v["mocap_filter"]["acceleration_psd_m2_s3"],
+        initial_bias_std_m_s2=dv["initial_bias_m_s2"],
+        reset_innovation_m=dv["reset_innovation_m"],
+        max_inputs=dv["max_inputs"],
+        max_reading_age_s=dv["max_reading_age_s"],
+        gravity_m_s2=gravity_m_s2,
+    )
 
 
 def build_params(raw: RawConfig) -> RuntimeParams:
@@ -236,6 +259,7 @@ def build_params(raw: RawConfig) -> RuntimeParams:
         control=control,
         haptic=haptic,
         mocap_filter=MocapFilterParams(**v["mocap_filter"]),
+        detection_velocity=_detection_velocity(v, g),
         model=model,
         haptic_urdf=urdf,
         base_hz=rates["base_hz"],

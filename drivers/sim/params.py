@@ -426,9 +426,9 @@ class ImuParams:
 
     #: whether the simulated PX4 reports it (false: rehearse a vehicle whose IMU stream is off)
     enabled: bool = _f(True, _Flag())
-    #: noise (std per axis) left after PX4's accelerometer low-pass: the frame's vibration (assumed, not
-    #: measured on the paper's vehicle: measure yours, PX4 vehicle_imu_status.var_accel in hover)
-    noise_m_s2: float = _f(0.5, _NONNEG)
+    #: noise (std per axis) left after PX4's accelerometer low-pass, the frame's vibration: PX4's own
+    #: default assumption (EKF2_ACC_NOISE 0.35 m/s^2), not a measurement of the paper's vehicle
+    noise_m_s2: float = _f(0.35, _NONNEG)
     #: corner of that noise (first-order low-pass of white noise; PX4's IMU_ACCEL_CUTOFF default 30 Hz)
     noise_corner_hz: float = _f(30.0, _POS)
     #: constant bias per body axis left by calibration (a few 0.01 m/s^2 on a calibrated Pixhawk)

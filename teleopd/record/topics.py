@@ -119,6 +119,18 @@ TOPIC_SCHEMAS: dict[str, JsonSchema] = {
                 "collective thrust [0, 1] the autopilot reported flying; null when it reports none",
                 nullable=True,
             ),
+            "v_detect_m_s": vector(
+                3,
+                "the detection observer's velocity in W [m/s] (accelerometer-aided, detection_velocity); "
+                "null: it used v_m_s (source mocap, or not started)",
+                nullable=True,
+            ),
+            "specific_force_m_s2": vector(
+                3,
+                "the autopilot's accelerometer, specific force in body FLU [m/s^2] (PX4 HIGHRES_IMU); "
+                "null when none was reported",
+                nullable=True,
+            ),
         },
     ),
     "/uam/reference": topic(
