@@ -116,9 +116,11 @@ detection_velocity:                # the velocity the detection observer (nu 0.2
   accel_noise_corner_hz: 30.0      # that noise's corner [Hz] (PX4 IMU_ACCEL_CUTOFF, default 30): with the std it sets the noise density std^2 / (pi f_c)
   bias_drift_m_s2: 0.03            # how far the accelerometer's bias (in W: tilt errors, calibration) may wander in 1 s [m/s^2]; its random walk density is this^2 per s
   initial_bias_m_s2: 0.3           # std of that bias when the filter starts [m/s^2] (a calibrated Pixhawk: a few 0.01, a tilted mount more)
+  reset_sigma: 6.0                 # a mocap position further than this many std of the aided prediction on an axis restarts the aided filter and the detection chain (observer re-initialised, detector disarmed for arm_after_quiet_s): the accelerometer told a motion the positions do not show. Measured: a whole pull <= 3.4 sigma (the release <= 2.5), a 5 m/s^2 accelerometer offset 6-8 sigma in its 2nd frame, then 10-13
   reset_innovation_m: 0.02         # a mocap position this far from the aided prediction [m] restarts the aided filter from the mocap filter's estimate (detection_velocity_reset on /events); the mocap gate already refused outliers (~9 mm at 120 Hz)
   max_inputs: 64                   # accelerometer inputs kept between two mocap positions (one per control tick: 256 ms at 250 Hz); older ones are folded in (a mocap outage)
   max_reading_age_s: 0.02          # an accelerometer reading older than this is not used [s] (5 control ticks)
+  max_accel_m_s2: 20.0             # a reading implying a larger acceleration (W, gravity removed) is not used [m/s^2] (accel_reading_refused on /events): ~2 g, as mocap_filter.max_accel_m_s2; the plug's release is ~5 m/s^2
 
 safety:
   mocap_timeout_s: 0.1             # a pose older than this is stale: no setpoint is sent

@@ -485,6 +485,8 @@ SCHEMA = Section(
                 "reset_innovation_m": number(positive=True, max=10.0, unit="m"),
                 "max_inputs": integer(positive=True, max=100_000, unit="inputs"),
                 "max_reading_age_s": number(positive=True, max=10.0, unit="s"),
+                "max_accel_m_s2": number(positive=True, max=1000.0, unit="m/s^2"),
+                "reset_sigma": number(positive=True, max=1000.0, unit="sigma"),
             }
         ),
         "safety": Section(

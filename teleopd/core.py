@@ -278,6 +278,10 @@ class ControlCore:
         """Whether the previous tick was steered (a change to True is the take-over)."""
         self._gap_s = 0.0
         """Time not integrated by the observers since their last step beyond one tick [s]."""
+        self._detection_restart = False
+        """:meth:`restart_detection` was called: done at the next valid tick."""
+        self.detection_restarts = 0
+        """Restarts of the detection chain done (:meth:`restart_detection`)."""
         self._grip_last = math.nan
         """The last valid haptic gripper angle [rad]."""
         self._grip_latch: float | None = None
@@ -390,6 +394,14 @@ class ControlCore:
         self._carry = (0.0, 0.0, 0.0)
         self.follow_vehicle(p_m, yaw_rad)
 
+    def restart_detection(self) -> None:
+        """The detection observer's velocity was false (the accelerometer-aided one disagreed with the
+        positions and restarted): at the next valid tick the detection observer re-initialises at the
+        velocity it is then given, keeping its estimate, the detector restarts from it and is disarmed
+        until its quiet time has passed; the control observer, the reference and a recovery in progress
+        are untouched."""
+        self._detection_restart = True
+
     def set_mode(self, mode: Mode) -> None:
         """Switch baseline/proposed from the next tick on (the operator's ``set_mode``). A recovery in
         progress runs to its end; the mode decides what the next detection does."""
@@ -456,6 +468,12 @@ class ControlCore:
                 v_d = float_list(x.v_detect_m_s)
                 if _finite_lists(v_d):
                     v_d_l = v_d
+        if valid and self._detection_restart:
+            self._detection_restart = False
+            self.detection_restarts += 1
+            self._obs_d = _observer_reinit(v_d_l, self._f_d_t, self.params.observer_detection)
+            self._detector.reset(self._f_d)
+            self._phase = phase_disarm(self._phase)
         steering = x.steering
         took_over = steering and not self._steering and valid
         if valid:

@@ -65,6 +65,7 @@ from teleopd.core import ControlCore, ControlInputs, ControlOutputs, HapticCore,
 from teleopd.errors import TeleopdError
 from teleopd.estimation.aided_velocity import (
     AidedState,
+    accel_plausible,
     aided_init,
     aided_input,
     aided_predict,
@@ -252,6 +253,8 @@ class Daemon:
         """The detection observer's accelerometer-aided velocity (``detection_velocity``)."""
         self.detection_velocity_resets = 0
         """Restarts of the aided velocity on a position far from its prediction (not counting starts)."""
+        self.accel_readings_refused = 0
+        """Accelerometer readings beyond ``detection_velocity.max_accel_m_s2``, not integrated."""
         self._mocap_rejected = 0
         """Poses not applied to the filter: invalid (tracking lost, non-finite), old, or implausible."""
         self.mocap_poses_implausible = 0
@@ -605,17 +608,27 @@ class Daemon:
         f = self._track.filter
         if f.stamp_s is None:
             return
-        if why == "innovation":
+        if why in ("innovation", "inconsistent"):
             self.detection_velocity_resets += 1
+            if self._control_core is not None:
+                self._control_core.restart_detection()
+            limit = (
+                f"{params.reset_innovation_m} m"
+                if why == "innovation"
+                else f"{params.reset_sigma} sigma of its prediction"
+            )
             self._limited_event(
                 "detection_velocity_reset",
-                f"the accelerometer-aided velocity disagreed with a mocap pose by more than "
-                f"{params.reset_innovation_m} m: restarted from the mocap estimate",
+                f"the accelerometer-aided velocity disagreed with a mocap pose by more than {limit}: "
+                "restarted from the mocap estimate; the detection observer restarts and the detector is "
+                "disarmed for its quiet time",
                 False,
+                reason=why,
                 resets=self.detection_velocity_resets,
                 hint=(
-                    "an accelerometer reading far off (vibration, a bad IMU stream) or a bias the filter "
-                    "cannot follow; detection_velocity.accel_noise_m_s2 / bias_drift_m_s2, or source: mocap"
+                    "an accelerometer reading far off (vibration, a knock, a bad IMU stream) or a bias the "
+                    "filter cannot follow; detection_velocity.accel_noise_m_s2 / bias_drift_m_s2, or source: "
+                    "mocap"
                 ),
             )
         self._aided = aided_start(self._aided, f.stamp_s, f.p_m, f.v_m_s, f.p00, f.p11, params)
@@ -629,6 +642,17 @@ class Daemon:
         accel = None
         if att is not None and now - att.stamp_s <= params.max_reading_age_s:
             accel = imu_acceleration_w(att.specific_force_m_s2, att.euler_rad, params.gravity_m_s2)
+            if accel is not None and not accel_plausible(accel, params):
+                self.accel_readings_refused += 1
+                self._limited_event(
+                    "accel_reading_refused",
+                    f"an accelerometer reading implying {math.sqrt(sum(a * a for a in accel)):.1f} m/s^2 "
+                    f"(over detection_velocity.max_accel_m_s2 = {params.max_accel_m_s2}) was not used",
+                    False,
+                    refused=self.accel_readings_refused,
+                    hint="a shock or a bad IMU sample; many: check the autopilot's mounting and vibration",
+                )
+                accel = None
         self._aided = aided_input(self._aided, now, accel, params)
         predicted = aided_predict(self._aided, now)
         return None if predicted is None else predicted[1]
@@ -876,6 +900,7 @@ class Daemon:
             self._yaw_cmd_rad = float(euler[2])
         if self._yaw_rate_cmd_rad_s != 0.0 and self._yaw_cmd_rad is not None:
             self._yaw_cmd_rad = wrap_angle_rad(self._yaw_cmd_rad + self._yaw_rate_cmd_rad_s * dt)
+        restarts = core.detection_restarts
         out = core.step(
             ControlInputs(
                 t_s=now,
@@ -933,6 +958,7 @@ class Daemon:
             att.thrust_normalized if att is not None else math.nan,
             v_detect,
             att.specific_force_m_s2 if att is not None else None,
+            core.detection_restarts != restarts,
         )
         if self._watchdog_period_s is not None and now >= self._next_watchdog_s:
             # Fed only here: a control loop that stops ticking stops feeding it (systemd restarts us).
@@ -1103,6 +1129,7 @@ class Daemon:
         thrust_flown: float,
         v_detect_m_s: FloatArray | None,
         specific_force_m_s2: tuple[float, float, float] | None,
+        detection_restarted: bool,
     ) -> None:
         rec = self.rec
         rec.offer_nowait(
@@ -1118,6 +1145,7 @@ class Daemon:
                 "thrust_flown_normalized": thrust_flown,
                 "v_detect_m_s": v_detect_m_s,
                 "specific_force_m_s2": specific_force_m_s2,
+                "detection_restarted": detection_restarted,
             },
         )
         rec.offer_nowait(

@@ -161,6 +161,8 @@ def replay(run: Run, overrides: Sequence[str] = ()) -> ReplayResult:
         else:  # before the first sample, or while the device was driven home: no command
             p_h = np.zeros(3)
         flown = st.get("thrust_flown_normalized")
+        if st.get("detection_restarted"):
+            core.restart_detection()
         # The same tick as the live core's, on the recorded inputs; the thrust applied during it is the
         # one the recording says was commanded at the previous tick (the live core's own).
         out = core.step(

@@ -144,6 +144,8 @@ def _detection_velocity(v: Any, gravity_m_s2: float) -> AidedVelocityParams | No
         max_inputs=dv["max_inputs"],
         max_reading_age_s=dv["max_reading_age_s"],
         gravity_m_s2=gravity_m_s2,
+        max_accel_m_s2=dv["max_accel_m_s2"],
+        reset_sigma=dv["reset_sigma"],
     )
 
 

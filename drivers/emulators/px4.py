@@ -397,6 +397,10 @@ class Px4Emulator(Px4Telemetry, Px4Receiver):
         )
         """``sim.faults`` of kind autopilot_link_loss: the link is cut in their windows (as by
         :meth:`set_link_loss`), judged at each datagram in or out on the emulator's clock."""
+        self._imu_offsets = tuple(
+            f for f in getattr(getattr(world, "params", None), "faults", ()) if f.kind == "imu_offset"
+        )
+        """``sim.faults`` of kind imu_offset: HIGHRES_IMU sent in their windows is moved by their offset."""
         self._stopped = False
         self._peer: tuple[str, int] | None = self._target
         self._link_lost = False

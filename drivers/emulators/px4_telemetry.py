@@ -25,6 +25,7 @@ from drivers.emulators.px4_protocol import (
     quaternion_world_wire,
     vector_world_wire,
 )
+from drivers.sim.faults import imu_offset_m_s2
 
 if TYPE_CHECKING:
     pass
@@ -183,6 +184,9 @@ class Px4Telemetry:
         force = self._plant.specific_force()
         if force is None:
             return None
+        offset = imu_offset_m_s2(self._imu_offsets, now)  # sim.faults imu_offset, on the world clock
+        if offset is not None:
+            force = (force[0] + offset[0], force[1] + offset[1], force[2] + offset[2])
         ax, ay, az = body_flu_frd(force)
         p, q, r = body_flu_frd(self._plant.sample().body_rate_rad_s)
         return self._tx.highres_imu_encode(

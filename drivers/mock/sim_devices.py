@@ -42,7 +42,7 @@ from drivers.emulators.px4_protocol import (
     mode_named,
 )
 from drivers.emulators.px4_vehicle import FlightController, WorldPlant
-from drivers.sim.faults import MocapFaults, MocapFrame, of_kind, silent_servo_ids
+from drivers.sim.faults import MocapFaults, MocapFrame, imu_offset_m_s2, of_kind, silent_servo_ids
 from drivers.sim.motors import MotorModel
 from teleopd.messages import (
     AUTOPILOT_COMMANDS,
@@ -279,6 +279,7 @@ class SimAutopilot(_SimDevice):
         self.statustexts: deque[StatusText] = deque(maxlen=100)
         """The last STATUSTEXTs PX4 would have sent, oldest first (for tests and the curious)."""
         self._link_losses = of_kind(world.params.faults, "autopilot_link_loss")
+        self._imu_offsets = of_kind(world.params.faults, "imu_offset")
         self._last_attitude: AttitudeReading | None = None
         self._last_status: AutopilotStatus | None = None
         self.setpoints_lost = 0
@@ -384,7 +385,12 @@ class SimAutopilot(_SimDevice):
         euler, rates = self._world.uam_attitude()
         thrust = self._motors.thrust_normalized(self._world.uam_thrust_command_n())
         imu = self._world.uam_specific_force()
-        reading = AttitudeReading(self._clock.now(), euler, rates, thrust, imu)
+        now = self._clock.now()
+        if imu is not None and self._imu_offsets:
+            offset = imu_offset_m_s2(self._imu_offsets, now)
+            if offset is not None:
+                imu = (imu[0] + offset[0], imu[1] + offset[1], imu[2] + offset[2])
+        reading = AttitudeReading(now, euler, rates, thrust, imu)
         if self._link_losses:
             if self._lost_for_s(reading.stamp_s) is not None:
                 return self._last_attitude

@@ -24,6 +24,9 @@ on the wire):
 - ``servo_silent`` (``bus`` haptic_bus | arm_bus, ``ids`` a list of servo ids or ``all``,
   ``duration_s``): those servos neither receive nor answer in [at_s, at_s + duration_s).
 - ``autopilot_link_loss`` (``duration_s``): no MAVLink traffic either way in [at_s, at_s + duration_s).
+- ``imu_offset`` (``offset_m_s2`` [x, y, z] in body FLU, ``duration_s``): the accelerometer readings the
+  autopilot reports in [at_s, at_s + duration_s) are moved by ``offset_m_s2`` (a vibration burst, a
+  knocked IMU, a bad sample: an input that lies).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ FAULT_KINDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "stall": (("duration_s",), ()),
     "servo_silent": (("bus", "ids", "duration_s"), ()),
     "autopilot_link_loss": (("duration_s",), ()),
+    "imu_offset": (("offset_m_s2", "duration_s"), ()),
 }
 """kind -> (required keys, optional keys), besides ``at_s`` and ``kind``."""
 
@@ -55,7 +59,8 @@ MAX_FRAMES = 100_000
 class Fault:
     """One scheduled fault (see the module docstring for each kind's fields and meaning).
 
-    ``at_s`` [s, world clock]; ``offset_m`` [m, W] (mocap_offset); ``frames`` (mocap_offset,
+    ``at_s`` [s, world clock]; ``offset_m`` [m, W] (mocap_offset); ``offset_m_s2`` [m/s^2, body FLU]
+    (imu_offset); ``frames`` (mocap_offset,
     mocap_replay); ``age_s`` [s] (mocap_replay); ``duration_s`` [s] (the others); ``bus`` and ``ids``
     (servo_silent; ``ids`` None: every servo of the bus).
     """
@@ -63,6 +68,7 @@ class Fault:
     at_s: float
     kind: str
     offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    offset_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
     frames: int = 1
     age_s: float = 0.0
     duration_s: float = 0.0
@@ -158,10 +164,13 @@ def _parse_one(item: Any, at: str, source: str, problems: list[str]) -> Fault | 
             if isinstance(raw, bool) or not isinstance(raw, int) or not 1 <= raw <= MAX_FRAMES:
                 problems.append(f"{where} a whole number from 1 to {MAX_FRAMES}")
             kwargs[key] = raw
-        elif key == "offset_m":
+        elif key in ("offset_m", "offset_m_s2"):
             xs = [_finite(v) for v in raw] if isinstance(raw, list | tuple) else []
             if len(xs) != 3 or any(x is None for x in xs):
-                problems.append(f"{where} a list of 3 finite numbers [m, W], e.g. [0.05, 0.0, 0.0]")
+                unit, example = "m, W", "[0.05, 0.0, 0.0]"
+                if key == "offset_m_s2":
+                    unit, example = "m/s^2, body FLU", "[5.0, 0.0, 0.0]"
+                problems.append(f"{where} a list of 3 finite numbers [{unit}], e.g. {example}")
             else:
                 kwargs[key] = (float(xs[0] or 0.0), float(xs[1] or 0.0), float(xs[2] or 0.0))
         elif key == "bus":
@@ -191,6 +200,15 @@ def _parse_one(item: Any, at: str, source: str, problems: list[str]) -> Fault | 
 def of_kind(faults: Iterable[Fault], kind: str) -> tuple[Fault, ...]:
     """The faults of ``kind``, in ``at_s`` order."""
     return tuple(f for f in faults if f.kind == kind)
+
+
+def imu_offset_m_s2(windows: Sequence[Fault], t_s: float) -> tuple[float, float, float] | None:
+    """The sum of the ``imu_offset`` faults of ``windows`` active at ``t_s`` [s] (m/s^2, body FLU), or None
+    when none is."""
+    on = [f.offset_m_s2 for f in windows if f.kind == "imu_offset" and f.at_s <= t_s < f.end_s]
+    if not on:
+        return None
+    return (sum(o[0] for o in on), sum(o[1] for o in on), sum(o[2] for o in on))
 
 
 def active(windows: Sequence[Fault], t_s: float) -> bool:

@@ -27,8 +27,10 @@ steps) and replayed to reach a new capture time or the control tick's time. So t
 delays nothing the accelerometer already saw.
 
 Only positions the mocap track accepted are applied (the daemon's rule: one judgement per pose). An
-innovation beyond ``reset_innovation_m`` (a wild accelerometer, a bias the filter cannot follow) says the
-estimate is wrong: the caller restarts it from the mocap filter's (:func:`aided_start`).
+innovation beyond ``reset_innovation_m``, or beyond ``reset_sigma`` standard deviations of its prediction
+on an axis (an accelerometer that lies: a 5 m/s^2 offset shows at 6-8 sigma in the second frame after it
+began, the plug's real release at <= 2.5 sigma), says the estimate is wrong: the caller restarts it from
+the mocap filter's (:func:`aided_start`) and restarts the detection chain that was fed the false velocity.
 
 Pure functions over frozen states: no clock, no I/O. Safe in the hot loop: the mean in plain floats;
 the covariance (3x3 numpy) is propagated only when a position is applied (120 Hz).
@@ -47,6 +49,7 @@ __all__ = [
     "SOURCES",
     "AidedState",
     "AidedVelocityParams",
+    "accel_plausible",
     "aided_init",
     "aided_input",
     "aided_predict",
@@ -86,6 +89,10 @@ class AidedVelocityParams:
     max_inputs: int
     max_reading_age_s: float
     gravity_m_s2: float
+    max_accel_m_s2: float = math.inf
+    """A reading implying a larger acceleration [m/s^2, W] is not used (:func:`accel_plausible`)."""
+    reset_sigma: float = math.inf
+    """An innovation beyond this many std of its prediction on an axis is ``inconsistent``."""
 
 
 @fast_frozen_init
@@ -159,6 +166,14 @@ def imu_acceleration_w(
     x2 = cp * fx + sp * z1
     z2 = -sp * fx + cp * z1
     return (cy * x2 - sy * y1, sy * x2 + cy * y1, z2 - gravity_m_s2)
+
+
+def accel_plausible(accel_w_m_s2: tuple[float, float, float], params: AidedVelocityParams) -> bool:
+    """Whether the acceleration (W, gravity removed) is within ``max_accel_m_s2``: a reading beyond it (a
+    shock, a bad sample) is not integrated into the velocity (the caller counts it and holds no input
+    for the tick). Safe in the hot loop."""
+    ax, ay, az = accel_w_m_s2
+    return math.sqrt(ax * ax + ay * ay + az * az) <= params.max_accel_m_s2
 
 
 def _transition(dt: float, q_v: float, q_b: float) -> tuple[FloatArray, FloatArray]:
@@ -269,10 +284,12 @@ def aided_update(
     """Apply one accepted mocap position captured at ``stamp_s`` [s] (``position_m`` [m, W]).
 
     Returns (state, why): ``why`` is "" when applied, else the state is unchanged and it says why:
-    ``start`` (not started), ``old`` (not newer than the state, or not finite) or ``innovation``
-    (beyond ``reset_innovation_m``). On ``start`` and ``innovation`` the caller (re)starts the filter
-    from the mocap filter's estimate. Safe in the hot loop (one small covariance propagation per
-    segment).
+    ``start`` (not started), ``old`` (not newer than the state, or not finite), ``innovation``
+    (its norm beyond ``reset_innovation_m``) or ``inconsistent`` (an axis beyond ``reset_sigma`` standard
+    deviations of the predicted innovation: the accelerometer told a motion the positions do not show).
+    On ``start``, ``innovation`` and ``inconsistent`` the caller (re)starts the filter from the mocap
+    filter's estimate (and, on the last two, the detection chain: what the velocity fed it was false).
+    Safe in the hot loop (one small covariance propagation per segment).
     """
     z = float_list(position_m)
     if state.stamp_s is None:
@@ -283,9 +300,12 @@ def aided_update(
     (x0, x1, x2), (v0, v1, v2) = _propagate_mean(state.p_m, state.v_m_s, state.bias_m_s2, pieces)
     cov = _propagate_cov(state.covariance, pieces, params)
     i0, i1, i2 = z[0] - x0, z[1] - x1, z[2] - x2
+    s = float(cov[0, 0]) + params.position_noise_m**2
+    worst = max(abs(i0), abs(i1), abs(i2))
     if math.sqrt(i0 * i0 + i1 * i1 + i2 * i2) > params.reset_innovation_m:
         return state, "innovation"
-    s = float(cov[0, 0]) + params.position_noise_m**2
+    if worst > params.reset_sigma * math.sqrt(s):
+        return state, "inconsistent"
     k = cov[:, 0] / s
     k0, k1, k2 = float(k[0]), float(k[1]), float(k[2])
     cov = cov - np.outer(k, cov[0, :])

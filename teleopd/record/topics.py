@@ -125,6 +125,10 @@ TOPIC_SCHEMAS: dict[str, JsonSchema] = {
                 "null: it used v_m_s (source mocap, or not started)",
                 nullable=True,
             ),
+            "detection_restarted": boolean(
+                "the detection chain restarted this tick (the aided velocity disagreed with the mocap "
+                "positions: detection_velocity_reset on /events)"
+            ),
             "specific_force_m_s2": vector(
                 3,
                 "the autopilot's accelerometer, specific force in body FLU [m/s^2] (PX4 HIGHRES_IMU); "

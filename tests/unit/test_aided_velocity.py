@@ -38,6 +38,8 @@ PARAMS = AidedVelocityParams(
     max_inputs=64,
     max_reading_age_s=0.02,
     gravity_m_s2=G,
+    max_accel_m_s2=20.0,
+    reset_sigma=6.0,
 )
 
 
@@ -242,3 +244,29 @@ def test_a_restart_keeps_the_bias_learnt() -> None:
     assert again.p_m == (1.0, 1.0, 1.0)
     assert again.bias_m_s2 == st.bias_m_s2
     assert again.covariance[2, 2] == st.covariance[2, 2]
+
+
+def test_an_accelerometer_that_lies_is_found_out_by_the_next_positions() -> None:
+    # Given a filter that has settled at rest for 2 s, the positions staying at the origin (nothing moves)
+    st = started()
+    verdicts: list[str] = []
+    k = 1
+    lie_s = 2.0
+    for i in range(1, 600):
+        t = i * TICK_S
+        # When from 2 s on the accelerometer reports 5 m/s^2 along x (a plug-release-sized lie)
+        st = aided_input(st, t, (5.0, 0.0, 0.0) if t > lie_s else (0.0, 0.0, 0.0), PARAMS)
+        while k * MOCAP_PERIOD_S <= t - LATENCY_S:
+            st2, why = aided_update(st, k * MOCAP_PERIOD_S, np.zeros(3), PARAMS)
+            verdicts.append(why)
+            if why:
+                break
+            st = st2
+            k += 1
+        if verdicts and verdicts[-1]:
+            break
+    # Then a position captured within 35 ms of the lie's start (the 4th frame: 1.6 mm off the prediction
+    # while the bias estimate takes up part of it) declares it inconsistent
+    assert verdicts[-1] == "inconsistent"
+    assert k * MOCAP_PERIOD_S - lie_s <= 0.035
+    assert all(v == "" for v in verdicts[:-1])

@@ -106,6 +106,15 @@ def run(clock: VirtualClock, body: Callable[[], Coroutine[Any, Any, None]]) -> N
             ],
             "sim.faults[1].duration_s: missing",
         ),
+        (
+            [{"at_s": 1.0, "kind": "imu_offset", "offset_m_s2": [5.0, 0.0], "duration_s": 1}],
+            "sim.faults[0].offset_m_s2: found [5.0, 0.0], expected a list of 3 finite numbers "
+            "[m/s^2, body FLU]",
+        ),
+        (
+            [{"at_s": 1.0, "kind": "imu_offset", "offset_m_s2": [5.0, 0.0, 0.0]}],
+            "sim.faults[0].duration_s: missing, a imu_offset fault needs offset_m_s2, duration_s",
+        ),
     ],
 )
 def test_a_bad_fault_is_an_error_naming_its_index_key_and_fix(faults: Any, expected: str) -> None:
@@ -334,3 +343,37 @@ def test_through_a_stall_px4_steps_on_even_when_another_device_advances_the_worl
     # than the world flying the held 0.3 rad/s pitch rate for 2 s (0.9 rad more)
     assert any("Failsafe activated" in t.text for t in ap.statustexts)
     assert abs(world.truth().euler_rad[1]) < 0.5
+
+
+def test_an_imu_offset_moves_the_accelerometer_readings_in_its_window_only() -> None:
+    faults = [{"at_s": 0.2, "kind": "imu_offset", "offset_m_s2": [5.0, 0.0, -1.0], "duration_s": 0.098}]
+    clean = SimAutopilot(World(sim([]), 0, URDF), VirtualClock(), 2.5)
+    world = World(sim(faults), 0, URDF)
+    clock = VirtualClock()
+    ap = SimAutopilot(world, clock, 2.5)
+    clean_clock = clean._clock  # the same ticks on an undisturbed world of the same seed
+    seen: list[tuple[float, Any, Any]] = []
+
+    async def body() -> None:
+        await ap.open()
+        while clock.now() < 0.4:
+            seen.append((clock.now(), ap.latest_attitude(), None))
+            await clock.sleep_until(round(clock.now() + 0.004, 9))
+
+    run(clock, body)
+    ref: list[Any] = []
+
+    async def body_clean() -> None:
+        await clean.open()
+        while clean_clock.now() < 0.4:
+            ref.append(clean.latest_attitude())
+            await clean_clock.sleep_until(round(clean_clock.now() + 0.004, 9))
+
+    run(clean_clock, body_clean)
+    assert len(ref) == len(seen)
+    for (t, reading, _), base in zip(seen, ref, strict=True):
+        d = np.subtract(reading.specific_force_m_s2, base.specific_force_m_s2)
+        if 0.2 <= t < 0.298:
+            np.testing.assert_allclose(d, [5.0, 0.0, -1.0], atol=1e-9)
+        else:
+            np.testing.assert_allclose(d, 0.0, atol=1e-12)
