@@ -12,9 +12,13 @@
    detector itself uses its Kalman filter's force, which is not recorded): close to, not equal to, the
    statistic the detector tested.
 
+3. Variants at 120 Hz, same seeds, pull and hover: the detection velocity from the mocap filter alone
+   (``detection_velocity.source=mocap`` with the q that source was tuned with, 20) and a vehicle whose
+   accelerometer is three times noisier than PX4's default assumption (1.0 m/s^2, sim and filter).
+
 No assertion (design: benchmarks measure and print). ``python bench/detection.py [--seeds 10] [--jobs 2]``
-(10 seeds: 40 runs, ~5-10 min with 2 jobs). ``--set KEY=VALUE`` applies to every run (e.g. to try
-another ``detector.rate_process_noise_n2_s3``).
+(10 seeds: 80 runs, ~10-15 min with 2 jobs; ``--no-variants``: 40). ``--set KEY=VALUE`` applies to
+every run (e.g. to try another ``detector.rate_process_noise_n2_s3``).
 """
 
 from __future__ import annotations
@@ -49,6 +53,15 @@ HOVER_SKIP_S = 2.0
 
 MOCAP_RATES_HZ = (120.0, 240.0, 360.0)
 """Motive's capture rates measured (120 Hz: the default sensing)."""
+
+VARIANTS = {
+    "mocap-only detection velocity (q 20)": [
+        "detection_velocity.source=mocap",
+        "detector.rate_process_noise_n2_s3=20",
+    ],
+    "accelerometer noise 1.0 m/s^2": ["sim.imu.noise_m_s2=1.0", "detection_velocity.accel_noise_m_s2=1.0"],
+}
+"""Measured at 120 Hz besides the default (item 3 of the docstring): name -> ``--set`` overrides."""
 
 
 def fly(name: str, overrides: list[str], seed: int, duration_s: float, out_dir: str) -> Run:
@@ -94,6 +107,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10, help="seeds 0 .. N-1")
     ap.add_argument("--jobs", type=int, default=2, help="runs in parallel (processes)")
     ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--no-variants", action="store_true", help="skip item 3 (the variants)")
     args = ap.parse_args()
     if args.seeds < 1:
         ap.error(f"--seeds: found {args.seeds}, expected 1 or more")
@@ -102,9 +116,17 @@ def main() -> None:
     delays: dict[float, list[float | None]] = {r: [] for r in MOCAP_RATES_HZ}
     early: dict[float, int] = dict.fromkeys(MOCAP_RATES_HZ, 0)
     hovers: list[tuple[int, int, float, float]] = []
+    variants = {} if args.no_variants else VARIANTS
     with tempfile.TemporaryDirectory() as d, ProcessPoolExecutor(args.jobs) as pool:
         pulls = [pool.submit(pull, r, s, args.extra, d) for r in MOCAP_RATES_HZ for s in seeds]
         hovering = [pool.submit(hover, s, args.extra, d) for s in seeds]
+        varied = {
+            name: (
+                [pool.submit(pull, 120.0, s, [*args.extra, *extra], d) for s in seeds],
+                [pool.submit(hover, s, [*args.extra, *extra], d) for s in seeds],
+            )
+            for name, extra in variants.items()
+        }
         for f in pulls:
             rate_hz, seed, delay, before = f.result()
             delays[rate_hz].append(delay)
@@ -113,7 +135,11 @@ def main() -> None:
         for h in hovering:
             hovers.append(h.result())
             print(f"  hover seed {hovers[-1][0]}: {hovers[-1][1:]}", file=sys.stderr)
-    print(f"{len(pulls) + len(hovering)} runs in {time.perf_counter() - t0:.0f} s wall ({args.jobs} jobs)")
+        variant_results = {
+            name: ([f.result() for f in vp], [f.result() for f in vh]) for name, (vp, vh) in varied.items()
+        }
+    runs = len(pulls) + len(hovering) + 2 * len(seeds) * len(variants)
+    print(f"{runs} runs in {time.perf_counter() - t0:.0f} s wall ({args.jobs} jobs)")
     if args.extra:
         print(f"with --set {' '.join(args.extra)}")
     n = f"seeds 0-{seeds[-1]}"
@@ -146,6 +172,31 @@ def main() -> None:
     )
     figure(f"false detections in 60 s of hover ({n})", detections, "", "0", detections == 0)
     figure(f"largest trigger statistic in hover ({n})", round(margin, 2), "N/s")
+    for name, (vp, vh) in variant_results.items():
+        got = [x[2] for x in vp if x[2] is not None]
+        early_v = sum(x[3] for x in vp)
+        false_v = sum(h[1] for h in vh)
+        worst_stat = max(h[2] for h in vh)
+        delay_text = (
+            f"{1e3 * min(got):.0f} / {1e3 * statistics.median(got):.0f} / {1e3 * max(got):.0f}"
+            if got
+            else "none"
+        )
+        print(
+            f"\n{name}, Motive 120 Hz, {n}: delay min / median / max {delay_text} ms, missed "
+            f"{len(vp) - len(got)}, before the release {early_v}; hover: detections {false_v}, largest "
+            f"statistic {worst_stat:.2f} N/s"
+        )
+        figure(
+            f"detection delay, {name}, median / worst ({n})",
+            f"{1e3 * statistics.median(got):.0f} / {1e3 * max(got):.0f}" if got else None,
+            "ms",
+        )
+        figure(
+            f"hover with {name}: false detections / largest statistic ({n})",
+            f"{false_v} / {worst_stat:.2f}",
+            "N/s",
+        )
 
 
 if __name__ == "__main__":
