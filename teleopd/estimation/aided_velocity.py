@@ -32,8 +32,9 @@ on an axis (an accelerometer that lies: a 5 m/s^2 offset shows at 6-8 sigma in t
 began, the plug's real release at <= 2.5 sigma), says the estimate is wrong: the caller restarts it from
 the mocap filter's (:func:`aided_start`) and restarts the detection chain that was fed the false velocity.
 
-Pure functions over frozen states: no clock, no I/O. Safe in the hot loop: the mean in plain floats;
-the covariance (3x3 numpy) is propagated only when a position is applied (120 Hz).
+Pure functions over frozen states: no clock, no I/O. Safe in the hot loop: the mean and the covariance
+(symmetric 3x3, six floats) in plain floats; the covariance is propagated only when a position is
+applied (120 Hz).
 """
 
 from __future__ import annotations
@@ -107,17 +108,27 @@ class AidedState:
     p_m: tuple[float, float, float]
     v_m_s: tuple[float, float, float]
     bias_m_s2: tuple[float, float, float]
-    covariance: FloatArray
+    cov6: Cov6
+    """The covariance's upper triangle (pp, pv, pb, vv, vb, bb) [SI]."""
     inputs: tuple[Input, ...]
     last_input_s: float | None = None
+
+    @property
+    def covariance(self) -> FloatArray:
+        """The per-axis 3x3 covariance of [p, v, b] as a new array."""
+        a, b, c, d, e, f = self.cov6
+        return np.array([[a, b, c], [b, d, e], [c, e, f]])
 
 
 _ZERO3 = (0.0, 0.0, 0.0)
 
+Cov6 = tuple[float, float, float, float, float, float]
+"""A symmetric 3x3 covariance as its upper triangle (00, 01, 02, 11, 12, 22)."""
+
 
 def aided_init() -> AidedState:
     """Not started: :func:`aided_start` starts it (from the mocap filter's estimate)."""
-    return AidedState(None, _ZERO3, _ZERO3, _ZERO3, np.zeros((3, 3)), (), None)
+    return AidedState(None, _ZERO3, _ZERO3, _ZERO3, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (), None)
 
 
 def aided_start(
@@ -137,8 +148,8 @@ def aided_start(
     if not all(math.isfinite(x) for x in (*p, *v, stamp_s, p_var_m2, v_var_m2_s2)):
         return state
     started = state.stamp_s is not None
-    b_var = float(state.covariance[2, 2]) if started else params.initial_bias_std_m_s2**2
-    cov = np.diag([max(p_var_m2, 0.0), max(v_var_m2_s2, 0.0), b_var])
+    b_var = state.cov6[5] if started else params.initial_bias_std_m_s2**2
+    cov: Cov6 = (max(p_var_m2, 0.0), 0.0, 0.0, max(v_var_m2_s2, 0.0), 0.0, b_var)
     bias = state.bias_m_s2 if started else _ZERO3
     return AidedState(
         stamp_s, (p[0], p[1], p[2]), (v[0], v[1], v[2]), bias, cov, state.inputs, state.last_input_s
@@ -176,20 +187,24 @@ def accel_plausible(accel_w_m_s2: tuple[float, float, float], params: AidedVeloc
     return math.sqrt(ax * ax + ay * ay + az * az) <= params.max_accel_m_s2
 
 
-def _transition(dt: float, q_v: float, q_b: float) -> tuple[FloatArray, FloatArray]:
-    """Per-axis F and Q of one segment of ``dt`` [s]: velocity noise density ``q_v``, bias ``q_b``."""
+def _predict_cov(cov: Cov6, dt: float, q_v: float, q_b: float) -> Cov6:
+    """``F P F^T + Q`` for one segment of ``dt`` [s] with ``F = [[1, dt, -dt^2/2], [0, 1, -dt], [0, 0, 1]]``,
+    velocity noise density ``q_v`` and bias density ``q_b`` (the exact Q of the continuous model)."""
+    a, b, c, d, e, f = cov
+    h = 0.5 * dt * dt
+    # rows of F P
+    r00, r01, r02 = a + dt * b - h * c, b + dt * d - h * e, c + dt * e - h * f
+    r11, r12 = d - dt * e, e - dt * f
     dt2 = dt * dt
     dt3 = dt2 * dt
-    f = np.array([[1.0, dt, -0.5 * dt2], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
-    q = q_v * np.array([[dt3 / 3.0, dt2 / 2.0, 0.0], [dt2 / 2.0, dt, 0.0], [0.0, 0.0, 0.0]])
-    q += q_b * np.array(
-        [
-            [dt2 * dt3 / 20.0, -dt2 * dt2 / 8.0, dt3 / 6.0],
-            [-dt2 * dt2 / 8.0, dt3 / 3.0, -dt2 / 2.0],
-            [dt3 / 6.0, -dt2 / 2.0, dt],
-        ]
+    return (
+        r00 + dt * r01 - h * r02 + q_v * dt3 / 3.0 + q_b * dt2 * dt3 / 20.0,
+        r01 - dt * r02 + q_v * dt2 / 2.0 - q_b * dt2 * dt2 / 8.0,
+        r02 + q_b * dt3 / 6.0,
+        r11 - dt * r12 + q_v * dt + q_b * dt3 / 3.0,
+        r12 - q_b * dt2 / 2.0,
+        f + q_b * dt,
     )
-    return f, q
 
 
 def _segments(inputs: tuple[Input, ...], t0: float, t1: float) -> list[tuple[float, Input | None]]:
@@ -231,16 +246,13 @@ def _propagate_mean(
     return (p0, p1, p2), (v0, v1, v2)
 
 
-def _propagate_cov(
-    cov: FloatArray, pieces: list[tuple[float, Input | None]], params: AidedVelocityParams
-) -> FloatArray:
+def _propagate_cov(cov: Cov6, pieces: list[tuple[float, Input | None]], params: AidedVelocityParams) -> Cov6:
     for dt, inp in pieces:
         if dt <= 0.0:
             continue
         known = inp is not None and inp[4]
         q_v = params.accel_psd_m2_s3 if known else params.unaided_psd_m2_s3
-        f, q = _transition(dt, q_v, params.bias_psd_m2_s5)
-        cov = f @ cov @ f.T + q
+        cov = _predict_cov(cov, dt, q_v, params.bias_psd_m2_s5)
     return cov
 
 
@@ -267,14 +279,12 @@ def aided_input(
     if len(inputs) <= params.max_inputs or state.stamp_s is None:
         if state.stamp_s is None and len(inputs) > params.max_inputs:
             inputs = inputs[-params.max_inputs :]
-        return AidedState(
-            state.stamp_s, state.p_m, state.v_m_s, state.bias_m_s2, state.covariance, inputs, t_s
-        )
+        return AidedState(state.stamp_s, state.p_m, state.v_m_s, state.bias_m_s2, state.cov6, inputs, t_s)
     # Fold the oldest segment: advance the state to the second-oldest input's time.
     t_new = inputs[1][0] if inputs[1][0] > state.stamp_s else state.stamp_s
     pieces = _segments(inputs, state.stamp_s, t_new)
     p, v = _propagate_mean(state.p_m, state.v_m_s, state.bias_m_s2, pieces)
-    cov = _propagate_cov(state.covariance, pieces, params)
+    cov = _propagate_cov(state.cov6, pieces, params)
     return AidedState(t_new, p, v, state.bias_m_s2, cov, inputs[1:], t_s)
 
 
@@ -298,18 +308,16 @@ def aided_update(
         return state, "old"
     pieces = _segments(state.inputs, state.stamp_s, stamp_s)
     (x0, x1, x2), (v0, v1, v2) = _propagate_mean(state.p_m, state.v_m_s, state.bias_m_s2, pieces)
-    cov = _propagate_cov(state.covariance, pieces, params)
+    a, b, c, d, e, f = _propagate_cov(state.cov6, pieces, params)
     i0, i1, i2 = z[0] - x0, z[1] - x1, z[2] - x2
-    s = float(cov[0, 0]) + params.position_noise_m**2
+    s = a + params.position_noise_m**2
     worst = max(abs(i0), abs(i1), abs(i2))
     if math.sqrt(i0 * i0 + i1 * i1 + i2 * i2) > params.reset_innovation_m:
         return state, "innovation"
     if worst > params.reset_sigma * math.sqrt(s):
         return state, "inconsistent"
-    k = cov[:, 0] / s
-    k0, k1, k2 = float(k[0]), float(k[1]), float(k[2])
-    cov = cov - np.outer(k, cov[0, :])
-    cov = 0.5 * (cov + cov.T)
+    k0, k1, k2 = a / s, b / s, c / s
+    cov: Cov6 = (a - k0 * a, b - k0 * b, c - k0 * c, d - k1 * b, e - k1 * c, f - k2 * c)
     b0, b1, b2 = state.bias_m_s2
     # Keep the input in force at the new stamp and every later one.
     kept = [inp for inp in state.inputs if inp[0] > stamp_s]
