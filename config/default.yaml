@@ -71,6 +71,7 @@ detector:                          # eq. (16): Kalman filter over the detection 
   rate_process_noise_n2_s3: 30.0   # spectral density of the white noise driving the force rate, tuned on the simulated mission with the accelerometer-aided detection velocity (docs/method.md "Detection delay", bench/detection.py): seeds 0-9, q 30 detects 30-37 ms after the release with the 60 s hover's largest statistic 3.8 N/s (2.0x under the threshold); q 20: 34-41 ms (2.3x); q 40: 29-35 ms (1.8x). With detection_velocity.source mocap use 20 (54-58 ms, 2.1x)
   rearm_below_n_s: 3.75            # the detector (re-)arms once the rate norm has stayed below this ...
   arm_after_quiet_s: 1.0           # ... for this long in nominal: at start-up (observers settling) and after a detection
+  unarmed_warn_after_s: 10.0       # nominal flight under teleopd with the detector still unarmed this long is logged (detector_unarmed, with the force rate that kept it so), again every this long: no recovery can fly meanwhile
 
 recovery:
   duration_s: 5.0                  # T_e, length of the recovery flight (Table II)
@@ -120,6 +121,7 @@ detection_velocity:                # the velocity the detection observer (nu 0.2
   reset_innovation_m: 0.02         # a mocap position this far from the aided prediction [m] restarts the aided filter from the mocap filter's estimate (detection_velocity_reset on /events); the mocap gate already refused outliers (~9 mm at 120 Hz)
   max_inputs: 64                   # accelerometer inputs kept between two mocap positions (one per control tick: 256 ms at 250 Hz); older ones are folded in (a mocap outage)
   max_reading_age_s: 0.02          # an accelerometer reading older than this is not used [s] (5 control ticks)
+  fallback_after_s: 8.0            # the detector kept unarmed this long in nominal flight with this velocity (a vibrating accelerometer: its noise keeps the force rate above detector.rearm_below_n_s) -> the detection observer uses the mocap velocity for the rest of the run (detection_velocity_fallback on /events). Measured: accelerometer noise 1.0 m/s^2 never arms
   max_accel_m_s2: 20.0             # a reading implying a larger acceleration (W, gravity removed) is not used [m/s^2] (accel_reading_refused on /events): ~2 g, as mocap_filter.max_accel_m_s2; the plug's release is ~5 m/s^2
 
 safety:

@@ -422,6 +422,7 @@ SCHEMA = Section(
                 "rate_process_noise_n2_s3": number(positive=True, max=1e6, unit="N^2/s^3"),
                 "rearm_below_n_s": number(positive=True, max=10_000.0, unit="N/s"),
                 "arm_after_quiet_s": number(nonneg=True, max=600.0, unit="s"),
+                "unarmed_warn_after_s": number(positive=True, max=3600.0, unit="s"),
             }
         ),
         # T_e is 5 s in the paper; a recovery flight of more than a minute is not a recovery
@@ -487,6 +488,7 @@ SCHEMA = Section(
                 "max_reading_age_s": number(positive=True, max=10.0, unit="s"),
                 "max_accel_m_s2": number(positive=True, max=1000.0, unit="m/s^2"),
                 "reset_sigma": number(positive=True, max=1000.0, unit="sigma"),
+                "fallback_after_s": number(positive=True, max=3600.0, unit="s"),
             }
         ),
         "safety": Section(

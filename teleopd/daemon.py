@@ -255,6 +255,13 @@ class Daemon:
         """Restarts of the aided velocity on a position far from its prediction (not counting starts)."""
         self.accel_readings_refused = 0
         """Accelerometer readings beyond ``detection_velocity.max_accel_m_s2``, not integrated."""
+        self._aided_fallen_back = False
+        """The detection observer gave up the aided velocity for the mocap one (see _watch_arming)."""
+        self._unarmed_since_s: float | None = None
+        """Since when teleopd has steered in nominal with the detector unarmed (None: armed, or not so)."""
+        self._unarmed_warn_at_s = math.inf
+        self._unarmed_peak_n_s = 0.0
+        """The largest force-rate norm [N/s] while unarmed (what kept the detector from arming)."""
         self._mocap_rejected = 0
         """Poses not applied to the filter: invalid (tracking lost, non-finite), old, or implausible."""
         self.mocap_poses_implausible = 0
@@ -598,7 +605,7 @@ class Daemon:
         the track's estimate (at the start, after a re-acquisition, on a position far from its own
         prediction: ``detection_velocity_reset`` on /events, rate-limited)."""
         params = self.p.detection_velocity
-        if params is None:
+        if params is None or self._aided_fallen_back:
             return
         why = "start"
         if not reacquired:
@@ -637,7 +644,7 @@ class Daemon:
         """The aided velocity at ``now`` after holding this tick's accelerometer reading (None: not
         configured or not started yet; the core then uses the mocap velocity)."""
         params = self.p.detection_velocity
-        if params is None:
+        if params is None or self._aided_fallen_back:
             return None
         accel = None
         if att is not None and now - att.stamp_s <= params.max_reading_age_s:
@@ -935,6 +942,7 @@ class Daemon:
                     True,
                 )
         self._watch_outputs(now, out, mocap_ok, att_ok)
+        self._watch_arming(now, out, steering)
         if out.send_setpoint:
             await self.dev.autopilot.send_setpoint(
                 AttitudeSetpoint(now, out.body_rate_d_rad_s, out.thrust_n, out.thrust_normalized)
@@ -1037,6 +1045,61 @@ class Daemon:
                 )
             else:
                 self._event("recovery_left", "nominal again: the operator steers", True)
+
+    def _watch_arming(self, now: float, out: ControlOutputs, steering: bool) -> None:
+        """A detector that cannot arm protects nothing: while teleopd steers in nominal with the detector
+        unarmed for ``detector.unarmed_warn_after_s``, ``detector_unarmed`` is logged (again every that
+        long), with the largest force-rate norm that kept it from arming; with the accelerometer-aided
+        velocity (its noise is the likely cause: a vibrating vehicle) the detection observer falls back
+        to the mocap velocity after ``detection_velocity.fallback_after_s`` for the rest of the run
+        (``detection_velocity_fallback``; the detection chain restarts on it)."""
+        if not steering or out.phase is not Phase.NOMINAL or out.phase_state.armed or not out.send_setpoint:
+            self._unarmed_since_s = None
+            return
+        det = self.p.control.detector
+        if self._unarmed_since_s is None:
+            self._unarmed_since_s = now
+            self._unarmed_warn_at_s = now + self.p.detector_unarmed_warn_after_s
+            self._unarmed_peak_n_s = 0.0
+            return
+        self._unarmed_peak_n_s = max(self._unarmed_peak_n_s, out.detector.rate_norm_n_s)
+        unarmed_s = now - self._unarmed_since_s
+        dv = self.p.detection_velocity
+        core = self._control_core
+        if dv is not None and not self._aided_fallen_back and unarmed_s >= dv.fallback_after_s and core:
+            self._aided_fallen_back = True
+            core.restart_detection()
+            self._unarmed_since_s = None
+            self._limited_event(
+                "detection_velocity_fallback",
+                f"the detector stayed unarmed for {unarmed_s:.1f} s with the accelerometer-aided velocity "
+                f"(force rate up to {self._unarmed_peak_n_s:.2f} N/s, arms below "
+                f"{self.p.control.phase.rearm_below_n_s} N/s): the detection observer uses the mocap "
+                "velocity from now on",
+                False,
+                hint=(
+                    "the accelerometer is noisier than detection_velocity.accel_noise_m_s2 assumes "
+                    "(vibration): measure it (/uam/state.specific_force_m_s2 in hover), fix the mount, or "
+                    "fly "
+                    "detection_velocity.source: mocap with detector.rate_process_noise_n2_s3: 20"
+                ),
+            )
+            return
+        if now >= self._unarmed_warn_at_s:
+            self._unarmed_warn_at_s = now + self.p.detector_unarmed_warn_after_s
+            ph = self.p.control.phase
+            self._limited_event(
+                "detector_unarmed",
+                f"the extraction detector has not armed for {unarmed_s:.1f} s of nominal flight: the force "
+                f"rate reached {self._unarmed_peak_n_s:.2f} N/s, it arms after {ph.arm_after_quiet_s} s "
+                f"below {ph.rearm_below_n_s} N/s (threshold {det.threshold_n_s} N/s); no recovery will fly "
+                "until it does",
+                False,
+                hint=(
+                    "noisy force estimate: a vibrating accelerometer (detection_velocity), noisy mocap, or "
+                    "detector.rate_process_noise_n2_s3 too high for this vehicle"
+                ),
+            )
 
     def _watch_geofence(self, now: float, p_m: FloatArray, steering: bool) -> None:
         """The measured position against the box (see the module docstring): a new excursion beyond the

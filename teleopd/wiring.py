@@ -98,6 +98,8 @@ class RuntimeParams:
     mocap_filter: MocapFilterParams
     detection_velocity: AidedVelocityParams | None
     """The detection observer's accelerometer-aided velocity; None: ``detection_velocity.source: mocap``."""
+    detector_unarmed_warn_after_s: float
+    """``detector.unarmed_warn_after_s``: nominal flight with the detector unarmed this long is logged."""
     model: HapticArmModel
     haptic_urdf: Path
     base_hz: int
@@ -146,6 +148,7 @@ def _detection_velocity(v: Any, gravity_m_s2: float) -> AidedVelocityParams | No
         gravity_m_s2=gravity_m_s2,
         max_accel_m_s2=dv["max_accel_m_s2"],
         reset_sigma=dv["reset_sigma"],
+        fallback_after_s=dv["fallback_after_s"],
     )
 
 
@@ -262,6 +265,7 @@ def build_params(raw: RawConfig) -> RuntimeParams:
         haptic=haptic,
         mocap_filter=MocapFilterParams(**v["mocap_filter"]),
         detection_velocity=_detection_velocity(v, g),
+        detector_unarmed_warn_after_s=v["detector"]["unarmed_warn_after_s"],
         model=model,
         haptic_urdf=urdf,
         base_hz=rates["base_hz"],

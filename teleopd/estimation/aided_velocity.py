@@ -32,6 +32,10 @@ on an axis (an accelerometer that lies: a 5 m/s^2 offset shows at 6-8 sigma in t
 began, the plug's real release at <= 2.5 sigma), says the estimate is wrong: the caller restarts it from
 the mocap filter's (:func:`aided_start`) and restarts the detection chain that was fed the false velocity.
 
+Written here rather than on filterpy (the detector's library): the filter must replay the inputs held
+since a delayed measurement's capture time and fold old ones, which filterpy's KalmanFilter does not do,
+and its generic 3x3 matrix steps cost several times the closed form below in the control tick.
+
 Pure functions over frozen states: no clock, no I/O. Safe in the hot loop: the mean and the covariance
 (symmetric 3x3, six floats) in plain floats; the covariance is propagated only when a position is
 applied (120 Hz).
@@ -94,6 +98,8 @@ class AidedVelocityParams:
     """A reading implying a larger acceleration [m/s^2, W] is not used (:func:`accel_plausible`)."""
     reset_sigma: float = math.inf
     """An innovation beyond this many std of its prediction on an axis is ``inconsistent``."""
+    fallback_after_s: float = math.inf
+    """The daemon's rule: a detector kept unarmed this long in nominal flight gives up this velocity [s]."""
 
 
 @fast_frozen_init

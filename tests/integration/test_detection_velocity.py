@@ -133,3 +133,58 @@ def test_an_accelerometer_that_lies_in_hover_restarts_the_detection_chain_instea
     assert all(np.isfinite(m["thrust_n"]) for m in cmds)
     p = np.array([m["p_m"] for m in run.messages["/uam/state"] if m["t"] > 5.0])
     assert float(np.max(np.linalg.norm(p - p[0], axis=1))) < 0.05
+
+
+def test_a_vibrating_accelerometer_that_keeps_the_detector_unarmed_falls_back_to_the_mocap_velocity(
+    tmp_path: Path,
+) -> None:
+    # Given an accelerometer three times noisier than PX4's default assumption (the filter told so too):
+    # its noise keeps the force rate above the arming level, so the detector never arms on it
+    path = tmp_path / "vibrating.mcap"
+    noisy = ["sim.imu.noise_m_s2=1.0", "detection_velocity.accel_noise_m_s2=1.0"]
+    run_simulation(
+        scenario=resolve_scenario("plug_pull"),
+        overrides=[*IN_THE_AIR, *noisy],
+        out=path,
+        seed=0,
+        duration_s=PULL_S,
+    )
+    run = read_run(path)
+    report = compute_report(run)
+    # Then after detection_velocity.fallback_after_s of unarmed nominal flight the detection observer
+    # takes the mocap velocity, the detector arms, and the release is still detected
+    fallback = events(run, "detection_velocity_fallback")
+    assert len(fallback) == 1
+    t_fallback = float(fallback[0]["t"])  # type: ignore[arg-type]
+    assert 7.9 <= t_fallback <= 8.2  # 8 s after the take-over at 0.06 s
+    later = [m for m in run.messages["/uam/state"] if m["t"] > t_fallback + 0.01]
+    assert all(m["v_detect_m_s"] is None for m in later)
+    assert report.detection_delay_s is not None and report.detection_delay_s <= 0.100
+    assert report.detections_before_release == 0
+
+
+def test_a_detector_that_cannot_arm_is_said_so(tmp_path: Path) -> None:
+    # Given mocap positions four times noisier than a calibrated body (the filter told so) and the
+    # mocap-only detection velocity: the force rate's noise stays above the arming level
+    path = tmp_path / "unarmed.mcap"
+    run_simulation(
+        scenario=resolve_scenario("plug_pull"),
+        overrides=[
+            *IN_THE_AIR,
+            "sim.operator.hover_duration_s=600",
+            "sim.mocap.position_noise_m=0.0008",
+            "mocap_filter.position_noise_m=0.0008",
+            "detection_velocity.source=mocap",
+        ],
+        out=path,
+        seed=0,
+        duration_s=21.0,
+    )
+    run = read_run(path)
+    armed = [m["detector_armed"] for m in run.messages["/phase"]]
+    assert not any(armed)
+    # Then it is logged after detector.unarmed_warn_after_s (10 s) and again every 10 s
+    warned = [float(m["t"]) for m in events(run, "detector_unarmed")]  # type: ignore[arg-type]
+    assert len(warned) == 2
+    assert warned[0] == pytest.approx(10.06, abs=0.05)
+    assert warned[1] == pytest.approx(20.06, abs=0.05)
