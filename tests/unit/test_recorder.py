@@ -193,6 +193,8 @@ def test_the_nullable_fields_are_exactly_the_listed_ones() -> None:
         ("/phase", "v_e_m_s"),
         ("/sim/truth", "t_release"),
         ("/autopilot/status", "heartbeat_age_s"),
+        ("/uam/state", "v_detect_m_s"),
+        ("/uam/state", "specific_force_m_s2"),
         ("/uam/state", "thrust_flown_normalized"),
     }
     error = TOPIC_SCHEMAS["/diagnostics/devices"]["properties"]["devices"]["additionalProperties"]
