@@ -16,8 +16,8 @@ with ``a_imu = R(phi) f_b - g e3`` (the measured specific force f_b rotated into
 ``w_a`` white of density ``accel_psd`` (the accelerometer's noise: std sigma through a first-order
 low-pass at f_c has the low-frequency density ``sigma^2 / (pi f_c)``) and ``w_b`` white of density
 ``bias_psd``. A reading taken at a control tick stands for the interval since the previous reading
-(it is what the accelerometer sensed over it: a backward hold) and is held on until the next. A tick without a
-usable accelerometer reading is a segment with ``a_imu = b`` (no acceleration known) and the mocap
+(it is what the accelerometer sensed over it: a backward hold) and is held on until the next. A tick
+without a usable accelerometer reading is a segment with ``a_imu = b`` (no acceleration known) and the mocap
 filter's white-acceleration density: the filter degrades to the mocap-only one, without a jump. The
 three axes share the model, so one 3x3 covariance serves all three.
 
@@ -28,9 +28,10 @@ delays nothing the accelerometer already saw.
 
 Only positions the mocap track accepted are applied (the daemon's rule: one judgement per pose). An
 innovation beyond ``reset_innovation_m``, or beyond ``reset_sigma`` standard deviations of its prediction
-on an axis (an accelerometer that lies: a 5 m/s^2 offset shows at 6-8 sigma in the second frame after it
-began, the plug's real release at <= 2.5 sigma), says the estimate is wrong: the caller restarts it from
-the mocap filter's (:func:`aided_start`) and restarts the detection chain that was fed the false velocity.
+on an axis (an accelerometer that lies: in the simulation a 5 m/s^2 offset passed 6 sigma within 2-4
+frames of its start, 17-33 ms, while a whole plug pull stayed under 3.4 sigma, its release under 2.5),
+says the estimate is wrong: the caller restarts it from the mocap filter's (:func:`aided_start`) and
+restarts the detection chain that was fed the false velocity.
 
 Written here rather than on filterpy (the detector's library): the filter must replay the inputs held
 since a delayed measurement's capture time and fold old ones, which filterpy's KalmanFilter does not do,

@@ -270,3 +270,10 @@ def test_an_accelerometer_that_lies_is_found_out_by_the_next_positions() -> None
     assert verdicts[-1] == "inconsistent"
     assert k * MOCAP_PERIOD_S - lie_s <= 0.035
     assert all(v == "" for v in verdicts[:-1])
+
+
+def test_the_config_offers_exactly_the_sources_there_are() -> None:
+    from teleopd.config import VELOCITY_SOURCES
+    from teleopd.estimation.aided_velocity import SOURCES
+
+    assert VELOCITY_SOURCES == SOURCES
