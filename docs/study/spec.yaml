@@ -1,5 +1,5 @@
 # the resolved sweep spec of config/sweeps/plug_pull_study.yaml (teleopd_version 0.1.0)
-scenario: /tmp/b1/config/scenarios/plug_pull.yaml
+scenario: /work/main/config/scenarios/plug_pull.yaml
 duration_s: 25.0
 set:
   sim.autopilot.start: air_offboard
