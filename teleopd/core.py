@@ -442,10 +442,14 @@ class ControlCore:
         """Both observers restart at their velocities (``v_l``, ``v_d_l``) keeping their estimates; the
         detector restarts from the detection estimate with a zero rate and is disarmed until its quiet
         time has passed."""
-        p = self.params
-        self._obs_c = _observer_reinit(v_l, self._f_c_t, p.observer_control)
-        self._obs_d = _observer_reinit(v_d_l, self._f_d_t, p.observer_detection)
+        self._obs_c = _observer_reinit(v_l, self._f_c_t, self.params.observer_control)
         self._gap_s = 0.0
+        self._reinit_detection(v_d_l)
+
+    def _reinit_detection(self, v_d_l: list[float]) -> None:
+        """The detection observer restarts at the velocity ``v_d_l`` keeping its estimate; the detector
+        restarts from that estimate with a zero rate and is disarmed until its quiet time has passed."""
+        self._obs_d = _observer_reinit(v_d_l, self._f_d_t, self.params.observer_detection)
         self._detector.reset(self._f_d)
         self._phase = phase_disarm(self._phase)
 
@@ -471,9 +475,7 @@ class ControlCore:
         if valid and self._detection_restart:
             self._detection_restart = False
             self.detection_restarts += 1
-            self._obs_d = _observer_reinit(v_d_l, self._f_d_t, self.params.observer_detection)
-            self._detector.reset(self._f_d)
-            self._phase = phase_disarm(self._phase)
+            self._reinit_detection(v_d_l)
         steering = x.steering
         took_over = steering and not self._steering and valid
         if valid:

@@ -1056,7 +1056,7 @@ class Daemon:
         if not steering or out.phase is not Phase.NOMINAL or out.phase_state.armed or not out.send_setpoint:
             self._unarmed_since_s = None
             return
-        det = self.p.control.detector
+        ph = self.p.control.phase
         if self._unarmed_since_s is None:
             self._unarmed_since_s = now
             self._unarmed_warn_at_s = now + self.p.detector_unarmed_warn_after_s
@@ -1073,27 +1073,24 @@ class Daemon:
             self._limited_event(
                 "detection_velocity_fallback",
                 f"the detector stayed unarmed for {unarmed_s:.1f} s with the accelerometer-aided velocity "
-                f"(force rate up to {self._unarmed_peak_n_s:.2f} N/s, arms below "
-                f"{self.p.control.phase.rearm_below_n_s} N/s): the detection observer uses the mocap "
-                "velocity from now on",
+                f"(force rate up to {self._unarmed_peak_n_s:.2f} N/s, arms below {ph.rearm_below_n_s} N/s): "
+                "the detection observer uses the mocap velocity from now on",
                 False,
                 hint=(
                     "the accelerometer is noisier than detection_velocity.accel_noise_m_s2 assumes "
                     "(vibration): measure it (/uam/state.specific_force_m_s2 in hover), fix the mount, or "
-                    "fly "
-                    "detection_velocity.source: mocap with detector.rate_process_noise_n2_s3: 20"
+                    "fly detection_velocity.source: mocap with detector.rate_process_noise_n2_s3: 20"
                 ),
             )
             return
         if now >= self._unarmed_warn_at_s:
             self._unarmed_warn_at_s = now + self.p.detector_unarmed_warn_after_s
-            ph = self.p.control.phase
             self._limited_event(
                 "detector_unarmed",
                 f"the extraction detector has not armed for {unarmed_s:.1f} s of nominal flight: the force "
                 f"rate reached {self._unarmed_peak_n_s:.2f} N/s, it arms after {ph.arm_after_quiet_s} s "
-                f"below {ph.rearm_below_n_s} N/s (threshold {det.threshold_n_s} N/s); no recovery will fly "
-                "until it does",
+                f"below {ph.rearm_below_n_s} N/s (threshold {self.p.control.detector.threshold_n_s} N/s); no "
+                "recovery will fly until it does",
                 False,
                 hint=(
                     "noisy force estimate: a vibrating accelerometer (detection_velocity), noisy mocap, or "

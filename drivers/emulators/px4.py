@@ -125,7 +125,7 @@ from drivers.emulators.px4_receive import Px4Receiver
 from drivers.emulators.px4_records import CommandRecord, MocapRecord, SetpointRecord, TimesyncEstimate
 from drivers.emulators.px4_telemetry import Px4Telemetry
 from drivers.emulators.px4_vehicle import GRAVITY_M_S2, FlightController, Plant, PointMassPlant, WorldPlant
-from drivers.sim.faults import active
+from drivers.sim.faults import active, of_kind
 from drivers.sim.motors import MotorModel
 from drivers.sim.params import MotorParams
 from teleopd.errors import ConfigError, DriverInitError
@@ -397,9 +397,7 @@ class Px4Emulator(Px4Telemetry, Px4Receiver):
         )
         """``sim.faults`` of kind autopilot_link_loss: the link is cut in their windows (as by
         :meth:`set_link_loss`), judged at each datagram in or out on the emulator's clock."""
-        self._imu_offsets = tuple(
-            f for f in getattr(getattr(world, "params", None), "faults", ()) if f.kind == "imu_offset"
-        )
+        self._imu_offsets = of_kind(getattr(getattr(world, "params", None), "faults", ()), "imu_offset")
         """``sim.faults`` of kind imu_offset: HIGHRES_IMU sent in their windows is moved by their offset."""
         self._stopped = False
         self._peer: tuple[str, int] | None = self._target

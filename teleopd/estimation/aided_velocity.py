@@ -283,9 +283,9 @@ def aided_input(
     else:
         entry = (start, 0.0, 0.0, 0.0, False)
     inputs = (*state.inputs, entry)
-    if len(inputs) <= params.max_inputs or state.stamp_s is None:
-        if state.stamp_s is None and len(inputs) > params.max_inputs:
-            inputs = inputs[-params.max_inputs :]
+    if state.stamp_s is None:  # nothing to fold into yet: keep the newest
+        inputs = inputs[-params.max_inputs :]
+    if state.stamp_s is None or len(inputs) <= params.max_inputs:
         return AidedState(state.stamp_s, state.p_m, state.v_m_s, state.bias_m_s2, state.cov6, inputs, t_s)
     # Fold the oldest segment: advance the state to the second-oldest input's time.
     t_new = inputs[1][0] if inputs[1][0] > state.stamp_s else state.stamp_s

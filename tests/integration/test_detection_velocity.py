@@ -31,22 +31,23 @@ RUNS = {
 }
 
 
+def fly(path: Path, overrides: list[str], duration_s: float) -> tuple[Run, RunReport]:
+    """The plug pull started in the air with ``overrides``, seed 0, recorded at ``path`` and read back."""
+    run_simulation(
+        scenario=resolve_scenario("plug_pull"),
+        overrides=[*IN_THE_AIR, *overrides],
+        out=path,
+        seed=0,
+        duration_s=duration_s,
+    )
+    run = read_run(path)
+    return run, compute_report(run)
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Run, RunReport]]:
     d = tmp_path_factory.mktemp("detection_velocity")
-    out: dict[str, tuple[Run, RunReport]] = {}
-    for name, overrides in RUNS.items():
-        path = d / f"{name}.mcap"
-        run_simulation(
-            scenario=resolve_scenario("plug_pull"),
-            overrides=[*IN_THE_AIR, *overrides],
-            out=path,
-            seed=0,
-            duration_s=PULL_S,
-        )
-        run = read_run(path)
-        out[name] = (run, compute_report(run))
-    return out
+    return {name: fly(d / f"{name}.mcap", overrides, PULL_S) for name, overrides in RUNS.items()}
 
 
 def events(run: Run, name: str) -> list[dict[str, object]]:
@@ -112,16 +113,9 @@ vertical 8 m/s^2 for 0.3 s (each within detection_velocity.max_accel_m_s2)."""
 def test_an_accelerometer_that_lies_in_hover_restarts_the_detection_chain_instead_of_a_recovery(
     tmp_path: Path,
 ) -> None:
-    path = tmp_path / "lies.mcap"
-    run_simulation(
-        scenario=resolve_scenario("plug_pull"),
-        overrides=[*IN_THE_AIR, "sim.operator.hover_duration_s=600", f"sim.faults={LIES}"],
-        out=path,
-        seed=0,
-        duration_s=15.0,
+    run, report = fly(
+        tmp_path / "lies.mcap", ["sim.operator.hover_duration_s=600", f"sim.faults={LIES}"], 15.0
     )
-    run = read_run(path)
-    report = compute_report(run)
     assert report.t_e_s is None, "a lying accelerometer flew a recovery"
     resets = events(run, "detection_velocity_reset")
     assert resets, "the lies were not found out"
@@ -140,17 +134,8 @@ def test_a_vibrating_accelerometer_that_keeps_the_detector_unarmed_falls_back_to
 ) -> None:
     # Given an accelerometer three times noisier than PX4's default assumption (the filter told so too):
     # its noise keeps the force rate above the arming level, so the detector never arms on it
-    path = tmp_path / "vibrating.mcap"
     noisy = ["sim.imu.noise_m_s2=1.0", "detection_velocity.accel_noise_m_s2=1.0"]
-    run_simulation(
-        scenario=resolve_scenario("plug_pull"),
-        overrides=[*IN_THE_AIR, *noisy],
-        out=path,
-        seed=0,
-        duration_s=PULL_S,
-    )
-    run = read_run(path)
-    report = compute_report(run)
+    run, report = fly(tmp_path / "vibrating.mcap", noisy, PULL_S)
     # Then after detection_velocity.fallback_after_s of unarmed nominal flight the detection observer
     # takes the mocap velocity, the detector arms, and the release is still detected
     fallback = events(run, "detection_velocity_fallback")
@@ -166,21 +151,13 @@ def test_a_vibrating_accelerometer_that_keeps_the_detector_unarmed_falls_back_to
 def test_a_detector_that_cannot_arm_is_said_so(tmp_path: Path) -> None:
     # Given mocap positions four times noisier than a calibrated body (the filter told so) and the
     # mocap-only detection velocity: the force rate's noise stays above the arming level
-    path = tmp_path / "unarmed.mcap"
-    run_simulation(
-        scenario=resolve_scenario("plug_pull"),
-        overrides=[
-            *IN_THE_AIR,
-            "sim.operator.hover_duration_s=600",
-            "sim.mocap.position_noise_m=0.0008",
-            "mocap_filter.position_noise_m=0.0008",
-            "detection_velocity.source=mocap",
-        ],
-        out=path,
-        seed=0,
-        duration_s=21.0,
-    )
-    run = read_run(path)
+    noisy_mocap = [
+        "sim.operator.hover_duration_s=600",
+        "sim.mocap.position_noise_m=0.0008",
+        "mocap_filter.position_noise_m=0.0008",
+        "detection_velocity.source=mocap",
+    ]
+    run, _ = fly(tmp_path / "unarmed.mcap", noisy_mocap, 21.0)
     armed = [m["detector_armed"] for m in run.messages["/phase"]]
     assert not any(armed)
     # Then it is logged after detector.unarmed_warn_after_s (10 s) and again every 10 s
